@@ -355,6 +355,11 @@ GAIT_CONTROL = Schema(
     {
         "op": (f_str(("pause", "resume", "set_nominal", "status")), REQ),
         "joints": (f_floats(N_JOINTS, -ANGLE, ANGLE), OPT),  # with set_nominal
+        # With set_nominal: the stance to walk with when it differs from where the robot
+        # stands now (`joints`); the gait steps each foot onto it in its next swing.
+        "nominal": (f_floats(N_JOINTS, -ANGLE, ANGLE), OPT),
+        # With set_nominal: footholds on the observed ground, body level (GaitParams.terrain).
+        "level": (F_BOOL, OPT),
         "owner": (f_str(), OPT),
     },
 )

@@ -303,6 +303,30 @@ def test_set_nominal_continues_from_new_stance(model: RobotModel) -> None:
     assert np.all(tips >= lo - 1e-9) and np.all(tips <= hi + 1e-9)
 
 
+def test_set_nominal_from_a_displaced_stance_steps_onto_the_nominal(model: RobotModel) -> None:
+    """After a recovery the robot stands with feet off the nominal (one slipped 4 cm out,
+    the body shifted): the gait resumes from there and steps every foot onto the
+    nominal it was given within its next swings, with stance feet never sliding."""
+    gen = GaitGenerator(model)
+    gen.set_goal(0.6, 0.0)
+    for _ in range(60):
+        gen.tick(DT)
+    gen.pause()
+    nominal = np.asarray(model.nominal_tips, dtype=float)
+    here = nominal + [0.01, -0.01, 0.0]
+    here[0, :2] += [0.04, 0.02]  # front_left slipped forward and out
+    q_here = ik_body_strict(model, here)
+    gen.set_nominal(q_here, ik_body_strict(model, nominal))
+    np.testing.assert_allclose(gen.tips, here, atol=1e-9)  # it continues from where it is
+    gen.resume()
+    outs = _walk(gen)
+    assert outs[-1].mode == "idle"
+    np.testing.assert_allclose(outs[-1].tips, nominal, atol=1e-3)
+    assert all(o.ok for o in outs)
+    # The first command after the resume is the stance it stands in (no jump).
+    assert np.max(np.abs(outs[0].tips - here)) < 0.01
+
+
 def test_unreachable_stride_is_reduced_and_reported() -> None:
     model = load_model("phantomx_long")
     gen = GaitGenerator(model, GaitParams(stride=0.3, lateral_stride=0.25, step_height=0.1))
@@ -402,3 +426,81 @@ def test_footholds_along_a_straight_path() -> None:
     np.testing.assert_allclose(gaps[:-1], 0.2)
     assert fl[-1][0] == pytest.approx(1.0 + nom[0, 0])
     assert steps[-1].legs == (0, 1, 2, 3, 4, 5)
+
+
+def _level_frame_tips(model: RobotModel, slope_deg: float, rpy: tuple[float, float]
+                      ) -> np.ndarray:
+    """Nominal x, y on a ground inclined by ``slope_deg`` about y (level frame), seen in B
+    of a body tilted by ``rpy`` (roll, pitch)."""
+    from common.quaternion import rpy_to_matrix
+
+    p = np.asarray(model.nominal_tips, dtype=float).copy()
+    p[:, 2] += np.tan(np.radians(slope_deg)) * p[:, 0]
+    r = np.asarray(rpy_to_matrix(rpy[0], rpy[1], 0.0))
+    return p @ r  # p_B = Rᵀ p_L, row-wise
+
+
+@pytest.mark.parametrize("slope_deg, rpy, expect", [
+    (6.0, (0.0, 0.0), 6.0),  # a level body over a 6° slope: footholds follow it
+    (0.0, (0.0, np.radians(4.0)), 0.0),  # a pitched body over flat ground: footholds level
+    (5.0, (np.radians(2.0), np.radians(-3.0)), 5.0),  # both
+])
+def test_level_footholds_follow_the_ground_in_the_level_frame(
+        slope_deg: float, rpy: tuple[float, float], expect: float) -> None:
+    model = load_model("phantomx")  # the long legs cannot reach a slope's footholds everywhere
+    gen = GaitGenerator(model, replace(default_params(model), terrain=True))
+    for _ in range(30):  # the estimate is smoothed over observations
+        gen.observe_ground(_level_frame_tips(model, slope_deg, rpy), (*rpy, 0.0), [True] * 6)
+    assert gen.ground is not None
+    np.testing.assert_allclose(gen.ground, [np.tan(np.radians(expect)), 0.0], atol=1e-3)
+    gen.set_goal(1.0, 0.0)
+    c0 = float(np.mean(np.asarray(model.nominal_tips)[:, 2]))
+    a = np.tan(np.radians(expect))
+    stepped = np.zeros(6, dtype=bool)
+    for _ in range(150):
+        out = gen.tick(DT)
+        stepped |= ~out.stance
+        # A foot that has stepped stands on the ground plane z = c0 + a·x, in stance too:
+        # the body climbs with the slope, so stance feet sink in B as they move back. (A
+        # swing re-aimed while the body accelerates keeps the height planned at lift-off:
+        # a·Δx, a few mm.)
+        down = stepped & out.stance
+        np.testing.assert_allclose(out.tips[down, 2], c0 + a * out.tips[down, 0],
+                                   atol=1e-6 + abs(a) * 0.025)
+        assert out.ok
+    assert stepped.all()
+
+
+def test_level_footholds_are_off_by_default_and_switched_by_set_nominal(model: RobotModel
+                                                                       ) -> None:
+    gen = GaitGenerator(model)
+    for _ in range(30):
+        gen.observe_ground(_level_frame_tips(model, 10.0, (0.0, 0.0)), (0.0, 0.0, 0.0),
+                           [True] * 6)
+    gen.set_goal(0.3, 0.0)
+    outs = [gen.tick(DT) for _ in range(100)]
+    z0 = np.asarray(model.nominal_tips)[:, 2]
+    assert not all(o.stance.all() for o in outs)
+    for o in outs:  # the thesis's gait: every foot down on the nominal plane
+        np.testing.assert_allclose(o.tips[o.stance, 2], z0[o.stance], atol=1e-9)
+    gen.pause()
+    gen.set_nominal(ik_body_strict(model, outs[-1].tips), level=True)
+    gen.resume()
+    outs = [gen.tick(DT) for _ in range(100)]
+    down = outs[-1].stance
+    assert np.ptp(outs[-1].tips[down, 2]) > 0.02  # now they follow the 10° slope
+
+
+def test_level_footholds_stay_reachable_where_the_slope_is_out_of_reach() -> None:
+    """The long legs stand near full extension at the rear of their stride: on a 10° slope
+    they cannot follow the ground everywhere, and the gait never asks them to."""
+    model = load_model("phantomx_long")
+    gen = GaitGenerator(model, replace(default_params(model), terrain=True))
+    for _ in range(30):
+        gen.observe_ground(_level_frame_tips(model, 10.0, (0.0, 0.0)), (0.0, 0.0, 0.0),
+                           [True] * 6)
+    gen.set_goal(1.0, 0.0)
+    outs = [gen.tick(DT) for _ in range(300)]
+    assert all(o.ok for o in outs)
+    down = outs[-1].stance
+    assert np.ptp(outs[-1].tips[down, 2]) > 0.02  # it still follows the slope where it can

@@ -138,26 +138,74 @@ def test_restep_does_not_lift_a_leg_the_body_needs() -> None:
     assert step.skipped == [2] and step.order == []
 
 
-def test_level_body_keeps_the_feet_and_levels() -> None:
+def _tilted_state(model, rpy, swing=(), slip=None):
+    """Joints of a robot whose feet stand on flat ground (z = −h in the level frame) while
+    the body is tilted by ``rpy``; ``swing`` legs 3 cm up; ``slip`` = (leg, dx, dy)."""
+    from common.kinematics import ik_body
+    from common.quaternion import rpy_to_matrix
+
+    tips_l = np.asarray(model.nominal_tips, dtype=float).copy()
+    for leg in swing:
+        tips_l[leg, 2] += 0.03
+    if slip is not None:
+        tips_l[slip[0], :2] += slip[1:]
+    r = np.asarray(rpy_to_matrix(rpy[0], rpy[1], 0.0))
+    q, ok = ik_body(model, tips_l @ r)  # p_B = Rᵀ p_L, row-wise
+    assert ok.all()
+    return q, tips_l
+
+
+@pytest.mark.parametrize("robot", ["phantomx", "phantomx_long"])
+@pytest.mark.parametrize("case", ["tilted", "tripod_in_the_air", "slipped_foot"])
+def test_body_recovery_keeps_the_feet_levels_and_puts_feet_down(robot: str, case: str
+                                                                 ) -> None:
     from common.kinematics import tips_in_body
     from common.quaternion import rpy_to_matrix
-    from services.stabiliser.level import level_body
+    from services.stabiliser.body import plan_body_recovery
+    from services.stabiliser.timing import max_speed
+
+    model = load_model(robot)
+    rpy = (math.radians(2.5), math.radians(-4.0), 0.3)
+    swing = (1, 2, 5) if case != "tilted" else ()
+    slip = (0, 0.04, 0.03) if case == "slipped_foot" else None
+    q, tips_l = _tilted_state(model, rpy, swing, slip)
+    sup = np.ones(6, dtype=bool)
+    sup[list(swing)] = False
+    before = stability.classify(model, q, rpy, sup)
+    assert before.cls in ("critical", "unstable")
+    nominal = tips_in_body(model, treelib.c_init(model))
+    rec = plan_body_recovery(model, q, rpy, sup, nominal, 4.0, 50.0)
+    assert rec is not None
+    np.testing.assert_allclose(rec.samples[0], q, atol=1e-9)
+    np.testing.assert_allclose(rec.samples[-1], rec.final)
+    assert rec.cls == "stable"
+    assert max_speed(np.arange(len(rec.samples)) / 50.0, rec.samples) <= 4.0 * 1.05
+    # The support feet never move in the world: the body turns level and shifts by
+    # rec.shift, so at the end each support tip is at p_L − shift in the level body.
+    final = tips_in_body(model, rec.final)
+    kept = sup.copy()
+    kept[rec.placed] = False
+    np.testing.assert_allclose(final[kept], (tips_l - rec.shift)[kept], atol=1e-6)
+    # Every foot ends on the ground plane (z = −h in L) and the body at nominal height.
+    np.testing.assert_allclose(final[:, 2] + rec.shift[2], tips_l[sup, 2].mean(), atol=1e-6)
+    assert set(rec.placed) >= set(swing)
+    for leg in rec.placed:  # placed feet go to c_init's x, y
+        np.testing.assert_allclose(final[leg, :2], nominal[leg, :2], atol=1e-6)
+    # Along the way the support feet stay put too: R_s·p_B + s·shift is constant.
+    res = stability.classify(model, rec.final, np.zeros(3), np.ones(6, dtype=bool))
+    assert res.cls == "stable" and res.margin > 0.02
+    world = tips_in_body(model, rec.samples[0])[kept] @ np.asarray(
+        rpy_to_matrix(rpy[0], rpy[1], 0.0)).T
+    np.testing.assert_allclose(world, tips_l[kept], atol=1e-6)
+
+
+def test_body_recovery_refuses_what_it_cannot_hold() -> None:
+    from services.stabiliser.body import plan_body_recovery
 
     model = load_model("phantomx")
-    pitch = math.radians(8.0)
-    q = treelib.c_init(model)  # nominal stance: body parallel to the ground ...
-    rpy = np.array([0.0, pitch, 0.0])  # ... which is an 8° slope: the body is pitched
-    sup = np.ones(6, dtype=bool)
-    path = level_body(model, q, rpy, sup)
-    assert path is not None
-    np.testing.assert_allclose(path[0], q)
-    # World-fixed feet: R_wb · tip is the same at every waypoint (body origin fixed).
-    world0 = tips_in_body(model, q) @ np.asarray(rpy_to_matrix(0.0, pitch, 0.0)).T
-    for k, qk in enumerate(path):
-        s = k / (len(path) - 1)
-        r = np.asarray(rpy_to_matrix(0.0, (1 - s) * pitch, 0.0))
-        np.testing.assert_allclose(tips_in_body(model, qk) @ r.T, world0, atol=1e-9)
-    # Level body: the predicted orientation on that slope is level and stable.
-    incl = stability.inclination_matrix(0.0, pitch)
-    res = stability.classify_configurations(model, path[-1][None], incl)
-    assert abs(res.rpy[0, 1]) < 1e-6 and res.codes[0] == 0
+    q, _ = _tilted_state(model, (0.0, math.radians(-4.0), 0.0))
+    why: list[str] = []
+    sup = np.array([True, True, False, False, False, False])
+    assert plan_body_recovery(model, q, (0.0, -0.07, 0.0), sup, np.zeros((6, 3)), 4.0, 50.0,
+                              why) is None
+    assert why == ["fewer than three support legs"]

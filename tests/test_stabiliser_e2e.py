@@ -41,6 +41,14 @@ def _control(session, keys: Keys, **req) -> dict:
     raise AssertionError("sim/control did not answer")
 
 
+def _gait_status(session, keys: Keys) -> dict:
+    req = msg.GAIT_CONTROL.encode(op="status", owner="test")
+    for r in session.get(keys.gait_control, payload=req, timeout=5.0):
+        assert r.ok is not None, r.err.payload.to_bytes()
+        return msg.unpack(r.ok.payload.to_bytes())
+    raise AssertionError("gait/control did not answer")
+
+
 @pytest.mark.parametrize("arm", ["on", "off"])
 def test_slip_recovery(arm: str, data_dir, tmp_path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -97,6 +105,9 @@ def test_slip_recovery(arm: str, data_dir, tmp_path) -> None:
             after = [c for t, c in classes if t > t0]
         for s in subs:
             s.undeclare()
+        print("stabiliser events:", [{k: v for k, v in e.items() if k in (
+            "event", "execution", "recovery_s", "latency_s", "drag_m", "body_placed",
+            "violations", "body_why")} for e in events])
         assert "critical" in names, f"the shove made no critical state: {names}"
         assert any(c in ("critical", "unstable") for c in after)
         if arm == "on":
@@ -107,6 +118,12 @@ def test_slip_recovery(arm: str, data_dir, tmp_path) -> None:
             assert executing["latency_s"] < 0.5
             assert n_cmd > 0
             assert after[-1] == "stable"
+            # Back to stable within 2 s of the critical state (issue 5), and the gait is
+            # handed back: no longer paused, nobody owns it.
+            recovered = next(e for e in events if e["event"] == "recovered")
+            assert recovered["recovery_s"] <= 2.0, (recovered, planned)
+            status = _gait_status(session, keys)
+            assert status["mode"] != "paused" and status["owner"] == "", status
         else:
             assert "observed" in names and "planned" not in names, names
             assert n_cmd == 0, "the observing stabiliser commanded the servos"

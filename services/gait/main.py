@@ -179,7 +179,10 @@ class GaitService:
                 raise msg.MessageError("joints: missing field (set_nominal needs joints[18])")
             if g.mode != "paused":
                 raise msg.MessageError("set_nominal: pause the gait first")
-            g.set_nominal(validate_nominal(self.model, m["joints"]))
+            nominal = m.get("nominal")
+            g.set_nominal(validate_nominal(self.model, m["joints"]),
+                          None if nominal is None else validate_nominal(self.model, nominal),
+                          level=m.get("level"))
         return self.status_dict()
 
     def status_dict(self) -> dict:
@@ -218,6 +221,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--stride", type=float, default=None, help="m (default: per platform)")
     p.add_argument("--step-height", type=float, default=None, help="m")
     p.add_argument("--cycle-time", type=float, default=None, help="s")
+    p.add_argument("--level-footholds", action="store_true",
+                   help="footholds on the observed ground with the body level (the "
+                   "stabiliser turns this on when it first hands the servos back)")
     p.add_argument("--dead-reckoning", action="store_true",
                    help="odometry from the commanded motion only (no leg odometry)")
     args = p.parse_args(argv)
@@ -229,6 +235,8 @@ def main(argv: list[str]) -> int:
     keys = Keys(model.name)
     overrides = {k: v for k, v in (("stride", args.stride), ("step_height", args.step_height),
                                    ("cycle_time", args.cycle_time)) if v is not None}
+    if args.level_footholds:
+        overrides["terrain"] = True
     try:
         svc = GaitService(model, args.gait, args.rate, overrides)
     except ValueError as exc:
@@ -281,6 +289,18 @@ def main(argv: list[str]) -> int:
         with svc.lock:
             svc.on_measured_tips(tips, time.monotonic(), float(m["t"]))
 
+    def on_state(sample: zenoh.Sample) -> None:
+        # The monitor's state: measured tips, IMU roll/pitch, support legs — the ground
+        # under the feet for terrain-aware footholds (GaitGenerator.observe_ground).
+        try:
+            m = msg.STATE.decode(sample.payload.to_bytes())
+        except msg.MessageError:
+            return
+        if m["class"] == "unknown":
+            return
+        with svc.lock:
+            svc.generator.observe_ground(m["tips"], m["rpy"], m["support"])
+
     session = open_session(connect=args.connect, config_file=args.zenoh_config)
     cmd_pub = session.declare_publisher(keys.servo_cmd, express=True,
                                         congestion_control=zenoh.CongestionControl.DROP)
@@ -290,6 +310,7 @@ def main(argv: list[str]) -> int:
              session.declare_queryable(keys.gait_control, on_control),
              session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)]
     servo_sub = session.declare_subscriber(keys.servo_state, on_servo)
+    state_sub = session.declare_subscriber(keys.state, on_state)
     token = session.liveliness().declare_token(keys.alive("gait"))
 
     # Stand up: from the measured joints to the nominal stance at a gentle speed, so a
@@ -329,7 +350,7 @@ def main(argv: list[str]) -> int:
             next_t = time.monotonic()
         elif delay > 0:
             stop.wait(delay)
-    for d in [*decls, servo_sub]:
+    for d in [*decls, servo_sub, state_sub]:
         d.undeclare()
     token.undeclare()
     close_quietly(session)

@@ -48,6 +48,7 @@ from numpy.typing import ArrayLike
 
 from common.kinematics import body_to_leg, ik_body, ik_leg_frame, tips_in_body
 from common.model import LEG_NAMES, N_LEGS, RobotModel
+from common.quaternion import rpy_to_matrix
 from common.trajectory import Cubic, CubicSpline
 
 log = logging.getLogger(__name__)
@@ -318,6 +319,11 @@ class GaitParams:
     accel_time: float | None = None  # s to reach full speed (default: one cycle)
     face_goal: bool = True  # turn towards the goal while walking
     match_stance_velocity: bool = False  # swing ends move with the ground (C¹ at contact)
+    # Footholds on the ground plane the support feet show, in the level frame, so that the
+    # body stays level over slopes (GaitGenerator.observe_ground) — the task constraint
+    # "keep the body level" of §9.2; the stabiliser turns it on when it hands the servos
+    # back (set_nominal level=True). Off, or before any observation: on the nominal plane.
+    terrain: bool = False
 
     def __post_init__(self) -> None:
         gait_schedule(self.gait)
@@ -338,6 +344,12 @@ _DEFAULTS: dict[str, tuple[float, float, float, float]] = {
 }
 
 SAFETY = 0.005  # m kept inside the critical band's edge
+# Terrain-aware footholds (GaitGenerator.observe_ground): slopes below this are taken as
+# level (IMU noise, servo sag), above this as too steep to be ground; the estimate is
+# smoothed over observations with this weight for the newest.
+GROUND_DEADBAND = math.tan(math.radians(1.5))
+GROUND_MAX = math.tan(math.radians(25.0))
+GROUND_ALPHA = 0.2
 
 
 def default_params(model: RobotModel, gait: str = "tripod") -> GaitParams:
@@ -458,6 +470,8 @@ class GaitGenerator:
         self._remaining = 0.0
         self._stopping = False
         self._legs = [_LegState() for _ in range(N_LEGS)]
+        self.ground: np.ndarray | None = None  # (a, b): ground z = a·x + b·y + c in B
+        self._lift = np.zeros(N_LEGS)  # swing apex above the higher end, per leg
         self._set_stance(q0)
 
     # -- configuration ----------------------------------------------------------------------
@@ -466,6 +480,10 @@ class GaitGenerator:
         self._q = np.asarray(joints, dtype=float).reshape(18).copy()
         self.tips = np.asarray(tips_in_body(self.model, self._q), dtype=float)
         self.nominal = self.tips.copy()
+        # The nominal stance's plane: its intercept c0 is the body's height over the
+        # ground; terrain-aware footholds keep c0 and take the slope from observation.
+        a = np.column_stack([self.nominal[:, 0], self.nominal[:, 1], np.ones(N_LEGS)])
+        self._nominal_plane = np.linalg.lstsq(a, self.nominal[:, 2], rcond=None)[0]
         self._configure()
         for leg in self._legs:
             leg.stance = True
@@ -574,13 +592,28 @@ class GaitGenerator:
         else:
             self._pending_params = params
 
-    def set_nominal(self, joints: ArrayLike) -> None:
-        """The robot now stands at ``joints`` (e.g. after a recovery): make their tips the
-        nominal stance and continue the gait from there (all feet on the ground)."""
+    def set_nominal(self, joints: ArrayLike, nominal: ArrayLike | None = None,
+                    level: bool | None = None) -> None:
+        """The robot now stands at ``joints`` (e.g. after a recovery), all feet on the
+        ground: continue the gait from there, with the tips of ``nominal`` (default: of
+        ``joints``) as the nominal stance. Feet away from it are stepped onto it by their
+        next swing (until then the governor keeps them inside their stride bounds).
+        ``level``: footholds on the observed ground in the level frame from now on
+        (:attr:`GaitParams.terrain`)."""
         q = np.asarray(joints, dtype=float).reshape(18)
         if not np.all(np.isfinite(q)):
             raise ValueError("set_nominal: joints must be finite")
-        self._set_stance(q)
+        if nominal is not None:
+            qn = np.asarray(nominal, dtype=float).reshape(18)
+            if not np.all(np.isfinite(qn)):
+                raise ValueError("set_nominal: nominal must be finite")
+            self._set_stance(qn)
+            self._q = q.copy()
+            self.tips = np.asarray(tips_in_body(self.model, q), dtype=float)
+        else:
+            self._set_stance(q)
+        if level is not None and self.params is not None:
+            self.params = replace(self.params, terrain=bool(level))
         self.velocity[:] = 0.0
 
     # -- commands ---------------------------------------------------------------------------
@@ -690,10 +723,68 @@ class GaitGenerator:
                 k = min(k, max(room, 0.0) / abs(travel))
         return k
 
+    def observe_ground(self, tips: ArrayLike, rpy: ArrayLike, support: ArrayLike) -> None:
+        """The measured tips (B), the IMU's roll and pitch and the legs on the ground (the
+        monitor's state): the ground plane under the support feet, in the level frame —
+        so that a body tilted over flat ground (a slipped foot) is not taken for a slope
+        and footholds put it level again, while on a slope they follow the ground."""
+        sup = np.asarray(support, dtype=bool).reshape(N_LEGS)
+        sup = sup & np.array([leg.stance for leg in self._legs])
+        if sup.sum() < 3:
+            return
+        roll, pitch = (float(v) for v in np.asarray(rpy, dtype=float).reshape(-1)[:2])
+        r = np.asarray(rpy_to_matrix(roll, pitch, 0.0))  # B → level frame, yaw-free
+        p = np.asarray(tips, dtype=float).reshape(N_LEGS, 3)[sup] @ r.T
+        a = np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
+        coef = np.linalg.lstsq(a, p[:, 2], rcond=None)[0]
+        g = np.clip(coef[:2], -GROUND_MAX, GROUND_MAX)
+        if not np.all(np.isfinite(g)):
+            return
+        self.ground = g if self.ground is None else (
+            (1.0 - GROUND_ALPHA) * self.ground + GROUND_ALPHA * g)
+
+    def _ground_slope(self) -> np.ndarray | None:
+        if self.params is None or not self.params.terrain or self.ground is None:
+            return None
+        return np.where(np.abs(self.ground) < GROUND_DEADBAND, 0.0, self.ground)
+
     def _touchdown(self, i: int, v: np.ndarray) -> np.ndarray:
         d = stance_displacement(self.nominal[i : i + 1], v, self.t_stance)[0]
         xy = np.clip(self.nominal[i, :2] + d / 2.0, self.stride_lo[i], self.stride_hi[i])
-        return np.array([xy[0], xy[1], self.nominal[i, 2]])
+        slope = self._ground_slope()
+        self._lift[i] = self.step_height
+        if slope is None:
+            return np.array([xy[0], xy[1], self.nominal[i, 2]])
+        # On the observed ground plane at the nominal height under the body (c0); where the
+        # leg cannot reach that (or the swing's apex above it), as far towards it as it can.
+        z_flat = self.nominal[i, 2]
+        z_ground = float(self._nominal_plane[2] + slope[0] * xy[0] + slope[1] * xy[1])
+        for k in (1.0, 0.75, 0.5, 0.25, 0.0):
+            z = z_flat + k * (z_ground - z_flat)
+            z = min(max(z, self.box_lo[i, 2] + SAFETY), self.box_hi[i, 2] - SAFETY)
+            for h in (self.step_height, 0.6 * self.step_height, 0.3 * self.step_height):
+                top = max(z, self.tips[i, 2]) + h
+                # touchdown, the apex above both ends, and the corners of the stride
+                # rectangle the stance that follows may reach (the foot moves on the
+                # ground plane through the touchdown: it sinks in B as the body climbs)
+                lo, hi = self.stride_lo[i], self.stride_hi[i]
+                corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]],
+                                    [hi[0], hi[1]]])
+                zc = z + k * (corners - xy) @ slope
+                probe = np.repeat(self.tips[None], 7, axis=0)
+                probe[:, i] = [[xy[0], xy[1], z], [xy[0], xy[1], top],
+                               [self.tips[i, 0], self.tips[i, 1], top],
+                               *np.column_stack([corners, zc])]
+                if np.all(ik_body(self.model, probe)[1][:, i]):
+                    self._lift[i] = h
+                    return np.array([xy[0], xy[1], z])
+        self._lift[i] = self.step_height
+        return np.array([xy[0], xy[1], z])
+
+    def _at_nominal(self, i: int, tol: float) -> bool:
+        """Tip i on its nominal stance (x, y only while footholds follow the terrain)."""
+        axes = 2 if self._ground_slope() is not None else 3
+        return float(np.max(np.abs(self.tips[i, :axes] - self.nominal[i, :axes]))) < tol
 
     def _stance_velocity(self, i: int, v: np.ndarray) -> np.ndarray:
         p = self.tips[i]
@@ -709,8 +800,8 @@ class GaitGenerator:
         v0 = self._stance_velocity(i, v) if self.params.match_stance_velocity else np.zeros(2)
         v1 = self._stance_velocity(i, v) if self.params.match_stance_velocity else np.zeros(2)
         horizontal = Cubic(start[:2], target[:2], rest, v0, v1)  # eq. 2.19
-        if rest > 0.5 * T and self.step_height > 0.0:
-            apex = max(start[2], target[2]) + self.step_height
+        if rest > 0.5 * T and self._lift[i] > 0.0:
+            apex = max(start[2], target[2]) + self._lift[i]
             vertical: CubicSpline | Cubic = CubicSpline(
                 [0.0, 0.5 * rest, rest], [start[2], apex, target[2]]
             )  # eq. 2.20–2.22
@@ -768,8 +859,12 @@ class GaitGenerator:
         self.odometry[1] += s * dx + c * dy
         self.odometry[2] = math.remainder(yaw + dth, 2.0 * math.pi)
         cr, sr = math.cos(-dth), math.sin(-dth)
+        # On a slope the body climbs with the ground: stance feet sink in B by its rise.
+        slope = self._ground_slope()
+        dz = 0.0 if slope is None else float(slope[0] * dx + slope[1] * dy)
 
         settling = not np.any(desired) and not np.any(np.abs(v) > 1e-9)
+        sink = np.zeros(N_LEGS, dtype=bool)
         for i, leg in enumerate(self._legs):
             psi = float(psi_new[i])
             in_stance = psi < beta
@@ -777,7 +872,7 @@ class GaitGenerator:
             if leg.stance and not in_stance and not leg.skip:
                 # lift-off (ψ crossed β). Settling with the foot already on its nominal
                 # tip: it stays down for this cycle instead of stepping in place.
-                if settling and float(np.max(np.abs(self.tips[i] - self.nominal[i]))) < 5e-4:
+                if settling and self._at_nominal(i, 5e-4):
                     leg.skip = True
                 else:
                     leg.stance = False
@@ -786,6 +881,8 @@ class GaitGenerator:
                 x, y = self.tips[i, 0] - dx, self.tips[i, 1] - dy
                 self.tips[i, 0] = cr * x - sr * y  # p ← R(−ω dt)(p − v dt): the foot stays
                 self.tips[i, 1] = sr * x + cr * y  # still in W
+                if dz:
+                    sink[i] = True
                 if in_stance:
                     leg.skip = False
             else:
@@ -802,6 +899,14 @@ class GaitGenerator:
                     xy = np.clip(xy, self.box_lo[i, :2] + SAFETY, self.box_hi[i, :2] - SAFETY)
                     self.tips[i] = (xy[0], xy[1], z)
             leg.last_psi = psi
+        if np.any(sink):
+            # Stance feet follow the slope down in B as far as the legs reach (the long legs
+            # stand near full extension at the rear of their stride).
+            trial = self.tips.copy()
+            trial[sink, 2] = np.clip(trial[sink, 2] - dz, self.box_lo[sink, 2],
+                                     self.box_hi[sink, 2])
+            ok = np.asarray(ik_body(self.model, trial)[1])
+            self.tips[sink & ok] = trial[sink & ok]
         self.phase = new_phase
 
         if self._goal is not None:
@@ -820,7 +925,7 @@ class GaitGenerator:
         return (
             not np.any(np.abs(v) > 1e-9)
             and all(leg.stance for leg in self._legs)
-            and float(np.max(np.abs(self.tips - self.nominal))) < 1e-3
+            and all(self._at_nominal(i, 1e-3) for i in range(N_LEGS))
         )
 
     def _output(self) -> GaitOutput:

@@ -1,12 +1,25 @@
 """``hexapod stabiliser``: the real-time stabiliser (thesis §8.4).
 
 Subscribes to ``state``. When a state turns critical (or is already unstable) it
-pauses the gait (``gait/control`` — from then on it alone commands the servos),
-plans p_s = p_c ∪ p_near,r (services/stabiliser/recovery.py: nearest tree node,
-RRTConnect within 0.5 s, the tree path to the root), time-parameterises it within
-the servos' speed limits, streams it on ``servo/cmd``, waits for a stable state at the
-root and hands the servos back to the gait with the root as its new nominal stance.
-Every step is published on ``stabiliser/event`` with its timings. ``--off`` only
+pauses the gait (``gait/control`` — from then on it alone commands the servos) and:
+
+1. picks the trees of the estimated ground inclination β (§8.3) and starts the
+   feet-fixed recovery at once (services/stabiliser/body.py: the body levelled over the
+   support feet at the nominal height, the loose feet put down at c_init(β)) — a few ms
+   of IK, so the first command follows the critical state within milliseconds;
+2. meanwhile plans the thesis's p_s = p_c ∪ p_near,r (services/stabiliser/recovery.py:
+   nearest tree node, RRTConnect within 0.5 s, the tree path to the root) and reports it
+   (``planned``: timings, fallback, and ``drag_m``, how far executing it would drag the
+   support feet). When no feet-fixed recovery exists, p_s is executed instead: by
+   re-stepping one leg at a time when it would drag feet (services/stabiliser/
+   restep.py), node by node otherwise;
+3. streams the samples on ``servo/cmd`` within the servos' speed limits, waits for a
+   stable state and hands the servos back to the gait (``set_nominal``: where the robot
+   stands now, and c_init(β) as the stance to walk on — the gait's next swings carry the
+   feet there), which resumes.
+
+``--thesis-execution`` executes p_s node by node and hands back the root as the thesis
+does. Every step is published on ``stabiliser/event`` with its timings. ``--off`` only
 observes and reports (the experiments' baseline).
 
 The trees are loaded from ``--trees`` (default: var/trees/{robot}.npz); when the
@@ -29,11 +42,12 @@ import zenoh
 from common import messages as msg
 from common import stability
 from common.keys import Keys
+from common.kinematics import tips_in_body
 from common.model import RobotModel, load_model
 from common.runtime import service_parser, setup_logging, stop_event
 from common.session import close_quietly, open_session
 from services.stabiliser import trees as treelib
-from services.stabiliser.level import level_body
+from services.stabiliser.body import plan_body_recovery
 from services.stabiliser.recovery import RecoveryPlanner, support_drag
 from services.stabiliser.restep import plan_restep
 from services.stabiliser.timing import sample_path
@@ -110,6 +124,7 @@ class Stabiliser:
         self.counts = {"critical": 0, "recovered": 0, "failed": 0, "observed": 0}
         self.restep = restep
         self.step_height = min(0.045, 0.3 * model.constraints.tip_box[2])
+        self._c_init: dict[int, np.ndarray] = {}
 
     # -- zenoh side ---------------------------------------------------------------------------
 
@@ -166,55 +181,106 @@ class Stabiliser:
             return
         paused = self.gait("pause")
         state = m
+        hand = None
         for attempt in range(1, MAX_ATTEMPTS + 1):
-            ok, root = self.recover(arrived, state, attempt, stop)
+            ok, hand = self.recover(arrived, state, attempt, stop)
             if ok or stop.is_set():
                 break
             with self.newest_lock:
                 state = self.newest or state
             arrived = time.monotonic()
-        if root is not None and paused is not None:
-            self.gait("set_nominal", joints=[float(v) for v in root])
+        if hand is not None and paused is not None:
+            here, nominal = hand
+            self.gait("set_nominal", joints=[float(v) for v in here],
+                      nominal=[float(v) for v in nominal], level=self.restep)
         if paused is not None:
             self.gait("resume")
         self.cooldown_until = time.monotonic() + COOLDOWN_S
 
+    def nominal(self, k: int) -> np.ndarray:
+        """c_init(β) of the trees' inclination k (§8.3): the stance the gait walks on with."""
+        if k not in self._c_init:
+            roll, pitch = (float(v) for v in self.planner.trees.inclinations[k])
+            self._c_init[k] = treelib.c_init(self.model, roll, pitch)
+        return self._c_init[k]
+
+    def stream(self, samples: np.ndarray, attempt: int, arrived: float, t_plan: float,
+               fallback: bool, stop: threading.Event) -> threading.Thread:
+        """Stream joint samples on servo/cmd at the command rate (a thread, so that p_s can
+        be planned meanwhile); the first command publishes ``executing`` with the latency."""
+
+        def run() -> None:
+            period = 1.0 / COMMAND_RATE
+            next_t = time.monotonic()
+            for i, q in enumerate(samples):
+                if stop.is_set():
+                    return
+                self.seq += 1
+                self.cmd_pub.put(msg.SERVO_CMD.encode(position=[float(v) for v in q],
+                                                      t=time.monotonic(), seq=self.seq,
+                                                      source="stabiliser"))
+                if i == 0:
+                    now = time.monotonic()
+                    self.event("executing", attempt=attempt, latency_s=now - arrived,
+                               plan_total_s=now - t_plan,
+                               duration_s=(len(samples) - 1) / COMMAND_RATE, fallback=fallback)
+                next_t += period
+                stop.wait(max(0.0, next_t - time.monotonic()))
+
+        th = threading.Thread(target=run, name="stabiliser-stream", daemon=True)
+        th.start()
+        return th
+
     def recover(self, arrived: float, m: dict, attempt: int, stop: threading.Event
-                ) -> tuple[bool, np.ndarray | None]:
+                ) -> tuple[bool, tuple[np.ndarray, np.ndarray] | None]:
+        """One attempt; (stable again, (where the robot stands, the gait's nominal))."""
         assert self.planner is not None
         support = m["support"]
+        q = np.asarray(m["joints"], dtype=float)
+        rpy = np.asarray(m["rpy"], dtype=float)
+        sup = np.asarray(support, dtype=bool)
         try:
             roll, pitch = ground_roll_pitch(m["rpy"], m["tips"], support)
         except ValueError:
             roll, pitch = 0.0, 0.0
         t_plan = time.monotonic()
-        plan = self.planner.plan(np.asarray(m["joints"]), (roll, pitch), support)
-        sup = np.asarray(support, dtype=bool)
+        k = self.planner.trees.nearest_inclination(roll, pitch)
+        body, why = None, []
+        if self.restep:
+            # The feet-fixed recovery (services/stabiliser/body.py) is a few ms of IK: it
+            # starts at once, and p_s is planned while it runs.
+            body = plan_body_recovery(self.model, q, rpy, sup,
+                                      tips_in_body(self.model, self.nominal(k)), self.v_max,
+                                      COMMAND_RATE, why)
+        streamer = None
+        if body is not None:
+            streamer = self.stream(body.samples, attempt, arrived, t_plan, False, stop)
+        plan = self.planner.plan(q, (roll, pitch), support)  # p_s, eq. 8.3
         drag = support_drag(self.model, plan.path, sup)
         execution, order, skipped = "path", [], []
-        levelled = None
-        if (self.restep and drag > DRAG_TOL and m["violations"]
-                and all(v.startswith("orientation.") for v in m["violations"])):
-            levelled = level_body(self.model, np.asarray(m["joints"]), np.asarray(m["rpy"]),
-                                  sup)
-        if levelled is not None:
-            # Only the orientation is critical: level the body over the feet where they
-            # stand (services/stabiliser/level.py) instead of dragging them to a root.
-            times, samples = sample_path(levelled, self.v_max, COMMAND_RATE)
-            execution = "level"
-            plan.path = np.vstack([plan.path[:1], levelled[-1:]])
+        body_fields: dict = {"body_why": why[-4:]}
+        if body is not None:
+            execution = "body"
+            samples = body.samples
+            here = body.final
+            body_fields = {"body_placed": body.placed, "body_shift_m": [float(v) for v in
+                                                                         body.shift],
+                           "body_class": body.cls, "body_notes": body.notes}
         elif self.restep and drag > DRAG_TOL:
-            step = plan_restep(self.model, plan.path[0], plan.path[-1], np.asarray(m["rpy"]),
-                               sup, self.step_height, self.v_max, COMMAND_RATE)
+            step = plan_restep(self.model, plan.path[0], plan.path[-1], rpy, sup,
+                               self.step_height, self.v_max, COMMAND_RATE)
             samples = step.samples
             if step.skipped:  # legs that could not step: finish along the straight line
                 _t, tail = sample_path(np.vstack([samples[-1], plan.path[-1]]), self.v_max,
                                        COMMAND_RATE)
                 samples = np.vstack([samples, tail[1:]])
-            times = np.arange(len(samples)) / COMMAND_RATE
             execution, order, skipped = "restep", step.order, step.skipped
+            here = plan.path[-1]
         else:
-            times, samples = sample_path(plan.path, self.v_max, COMMAND_RATE)
+            samples = sample_path(plan.path, self.v_max, COMMAND_RATE)[1]
+            here = plan.path[-1]
+        if streamer is None:
+            streamer = self.stream(samples, attempt, arrived, t_plan, plan.fallback, stop)
         self.event("planned", attempt=attempt, nn_s=plan.nn_s, plan_s=plan.plan_s,
                    fallback=plan.fallback, from_unstable=plan.from_unstable,
                    nodes=len(self.planner.trees), path_nodes=len(plan.path),
@@ -223,26 +289,15 @@ class Stabiliser:
                    tree_inclination_deg=[math.degrees(v) for v in
                                          self.planner.trees.inclinations[plan.inclination]],
                    drag_m=drag, execution=execution, step_order=order, skipped=skipped,
-                   notes=plan.notes)
-        period = 1.0 / COMMAND_RATE
-        first = True
-        next_t = time.monotonic()
-        for q in samples:
-            if stop.is_set():
-                return False, None
-            self.seq += 1
-            self.cmd_pub.put(msg.SERVO_CMD.encode(position=[float(v) for v in q],
-                                                  t=time.monotonic(), seq=self.seq,
-                                                  source="stabiliser"))
-            if first:
-                first = False
-                self.event("executing", attempt=attempt,
-                           latency_s=time.monotonic() - arrived,
-                           plan_total_s=time.monotonic() - t_plan,
-                           duration_s=float(times[-1]), fallback=plan.fallback)
-            next_t += period
-            stop.wait(max(0.0, next_t - time.monotonic()))
-        root = plan.path[-1]
+                   duration_s=(len(samples) - 1) / COMMAND_RATE, notes=plan.notes,
+                   **body_fields)
+        # The thesis hands the gait the root (§8.4); otherwise it walks on with c_init(β)
+        # and its next swings carry the feet there.
+        nominal = plan.path[-1] if not self.restep else self.nominal(k)
+        while streamer.is_alive() and not stop.is_set():
+            streamer.join(timeout=0.1)
+        if stop.is_set():
+            return False, None
         done = time.monotonic()
         while time.monotonic() - done < SETTLE_TIMEOUT_S and not stop.is_set():
             try:
@@ -252,16 +307,18 @@ class Stabiliser:
             if t_state > done and s["class"] == "stable":
                 self.counts["recovered"] += 1
                 self.event("recovered", attempt=attempt, recovery_s=t_state - arrived,
-                           fallback=plan.fallback, margin=s["margin"])
-                self.log.info("recovered in %.2f s (attempt %d)", t_state - arrived, attempt)
-                return True, root
+                           fallback=plan.fallback, margin=s["margin"], execution=execution)
+                self.log.info("recovered in %.2f s (attempt %d, %s)", t_state - arrived,
+                              attempt, execution)
+                return True, (here, nominal)
         self.counts["failed"] += 1
         with self.newest_lock:
             last = self.newest
-        self.event("failed", attempt=attempt, reason="not stable at the root within "
-                   f"{SETTLE_TIMEOUT_S} s", last_class=(last or {}).get("class", ""),
+        self.event("failed", attempt=attempt, reason="not stable within "
+                   f"{SETTLE_TIMEOUT_S} s of the last command", execution=execution,
+                   last_class=(last or {}).get("class", ""),
                    violations=(last or {}).get("violations", []))
-        return False, root
+        return False, (here, nominal)
 
 
 def main(argv: list[str]) -> int:
@@ -274,7 +331,8 @@ def main(argv: list[str]) -> int:
                    help="pitch degrees lo:hi:step for trees built on first use")
     p.add_argument("--build-nodes", type=int, default=4000)
     p.add_argument("--thesis-execution", action="store_true",
-                   help="execute p_s node by node even when it drags feet (no re-stepping)")
+                   help="execute p_s node by node even when it drags feet and hand the gait "
+                   "the root (no feet-fixed recovery, no re-stepping)")
     args = p.parse_args(argv)
     log = setup_logging(args.log_level, "stabiliser")
     stop = stop_event()

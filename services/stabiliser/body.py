@@ -1,0 +1,219 @@
+"""Feet-fixed body recovery: level the body over the feet, then put the loose feet down.
+
+The thesis reaches a tree root by executing p_s node by node (§8.4.1). In simulation that
+drags the support feet by 40–280 mm on slips and slopes (``recovery.support_drag``),
+and the roots themselves are Gaussian samples around c_init (σ² = 0.01 rad², §8.3) whose
+feet lie up to 0.1 m apart in height: a gait that resumes from one walks on with a
+tilted body. What a critical state calls for is smaller: the stable configuration
+nearest in the *task* space. With the support feet where they stand (they cannot move
+without sliding), the body is turned level, brought to the nominal height above the
+ground plane of those feet and shifted towards the centre of their support polygon
+(the static margin of §5.1); then the legs in the air, and a support leg whose tip ends
+in the critical band of its box's x or y faces (eq. 6.8 — the foot that slipped), are put
+down on that plane at their c_init positions, one support leg at a time and only when
+the others keep the state statically stable. The gait then resumes from there with
+c_init(β) as its nominal stance and walks each foot back to it in one cycle.
+
+Pure functions of the measured state: joints, roll/pitch of the IMU, support legs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common import stability
+from common.kinematics import ik_body, tips_in_body
+from common.model import N_LEGS, RobotModel
+from common.quaternion import rpy_to_matrix
+from services.stabiliser.timing import sample_path
+
+SHIFT_FRACTIONS = (0.0, 0.35, 0.7, 1.0)  # of the way to the support polygon's centroid
+MAX_SHIFT = 0.05  # m: the body moves at most this far over its feet
+BODY_STEPS = 6  # waypoints of the body motion (IK at each: the tips move on a curve in B)
+CLEARANCE = 0.025  # m a placed foot is lifted above its start and its target
+
+
+@dataclass
+class BodyRecovery:
+    samples: np.ndarray  # (M, 18) joint targets at the command rate, from q
+    final: np.ndarray  # (18,) the last of them: every foot on the ground, body level
+    shift: np.ndarray  # (3,) body translation over the feet, m (level frame)
+    placed: list[int]  # legs put down at their c_init position (swing legs, slipped feet)
+    cls: str  # class of the final stance (level body, every foot in support)
+    margin: float  # its static margin, m
+    duration: float
+    notes: list[str] = field(default_factory=list)
+
+
+def _plane(points: np.ndarray) -> np.ndarray:
+    """Least-squares z = a·x + b·y + c through (k ≥ 3, 3) points: (a, b, c)."""
+    a = np.column_stack([points[:, 0], points[:, 1], np.ones(len(points))])
+    coef, *_ = np.linalg.lstsq(a, points[:, 2], rcond=None)
+    return coef
+
+
+def _leg_path(start: np.ndarray, goal: np.ndarray, lift: float) -> np.ndarray:
+    """Lift, carry, place: four tip positions (B). A foot already in the air at least
+    ``lift`` above the goal is carried at its height straight away."""
+    top = max(start[2], goal[2] + lift)
+    if start[2] < goal[2] + lift:
+        top = max(start[2], goal[2]) + lift
+    return np.array([start, [start[0], start[1], top], [goal[0], goal[1], top], goal])
+
+
+def _reachable_leg_path(model: RobotModel, tips: np.ndarray, legs: np.ndarray,
+                        goals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Tip paths (4, 6, 3) moving ``legs`` to ``goals`` with the highest clearance the IK
+    allows (the standard legs reach little above the stance), and their joints (4, 18)."""
+    for lift in (CLEARANCE, 0.6 * CLEARANCE, 0.3 * CLEARANCE, 0.0):
+        paths = np.repeat(tips[None], 4, axis=0)
+        for leg in legs:
+            paths[:, leg] = _leg_path(tips[leg], goals[leg], lift)
+        qs, ok = ik_body(model, paths)
+        if np.all(ok[:, legs]):
+            return paths, qs
+    return None
+
+
+def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
+                       support: np.ndarray | list[bool], targets: np.ndarray, v_max: float,
+                       rate_hz: float, why: list[str] | None = None) -> BodyRecovery | None:
+    """The feet-fixed recovery from the measured state (module docstring), or None.
+
+    ``targets``: (6, 3) tips in B of the stance the gait resumes with (c_init(β)); their
+    x, y are where placed feet go, onto the estimated ground plane. None when no body
+    pose over the current feet is reachable and leaves a stance that is not unstable;
+    ``why`` then collects the reasons, one per candidate pose.
+    """
+    why = [] if why is None else why
+    q = np.asarray(q, dtype=float).reshape(18)
+    sup = np.asarray(support, dtype=bool).reshape(N_LEGS)
+    if sup.sum() < 3:
+        why.append("fewer than three support legs")
+        return None
+    roll, pitch = float(rpy[0]), float(rpy[1])
+    r_lb = np.asarray(rpy_to_matrix(roll, pitch, 0.0))  # B → the level frame L (yaw-free)
+    tips_b = tips_in_body(model, q)
+    tips_l = tips_b @ r_lb.T
+    a, b, c = _plane(tips_l[sup])
+    if abs(a) > 0.6 or abs(b) > 0.6:  # steeper than ~31°: not a ground we can stand on
+        why.append("support feet on a plane steeper than 31°")
+        return None
+    height = -float(np.mean(np.asarray(model.nominal_tips)[:, 2]))
+    targets = np.asarray(targets, dtype=float).reshape(N_LEGS, 3)
+    centroid = tips_l[sup, :2].mean(axis=0)
+    toward = centroid * min(1.0, MAX_SHIFT / max(float(np.linalg.norm(centroid)), 1e-9))
+    zero = np.zeros(3)
+
+    best = None
+    for frac in SHIFT_FRACTIONS:
+        txy = frac * toward
+        t = np.array([txy[0], txy[1], a * txy[0] + b * txy[1] + c + height])
+        body_tips = tips_l - t  # B' = L shifted by t: level body, support feet fixed
+        q_body, ok = ik_body(model, np.where(sup[:, None], body_tips, tips_b))
+        if not np.all(ok[sup]):
+            why.append(f"shift {frac}: support legs {np.flatnonzero(sup & ~ok).tolist()} "
+                       "cannot reach under a level body")
+            continue
+        q_body = q_body.reshape(N_LEGS, 3)
+        q_body[~sup] = q.reshape(N_LEGS, 3)[~sup]  # legs in the air keep their joints
+        q_body = q_body.reshape(18)
+        mid = stability.classify(model, q_body, zero, sup)
+        if mid.cls == "unstable":
+            why.append(f"shift {frac}: level body unstable: {', '.join(mid.violations)}")
+            continue
+        # Where placed feet land: their target x, y on the ground plane (in B').
+        ground = targets.copy()
+        ground[:, 2] = a * (targets[:, 0] + t[0]) + b * (targets[:, 1] + t[1]) + c - t[2]
+        # Support tips outside their box, or in the critical band of its x or y faces (a
+        # foot that slid), are re-placed. A tip high or low in its box is where the ground
+        # is (a slope, a step): it stays.
+        lo, hi = _boxes(model, critical=True)
+        blo, bhi = _boxes(model, critical=False)
+        bad = sup & (np.any((body_tips[:, :2] < lo[:, :2]) | (body_tips[:, :2] > hi[:, :2]),
+                            axis=1) | np.any((body_tips < blo) | (body_tips > bhi), axis=1))
+        final_tips = np.where(sup[:, None] & ~bad[:, None], body_tips, ground)
+        q_final, ok = ik_body(model, final_tips)
+        if not np.all(ok):
+            why.append(f"shift {frac}: legs {np.flatnonzero(~ok).tolist()} cannot be put down")
+            continue
+        fin = stability.classify(model, q_final, zero, np.ones(N_LEGS, dtype=bool))
+        if fin.cls == "unstable":
+            why.append(f"shift {frac}: final stance unstable: {', '.join(fin.violations)}")
+            continue
+        key = (fin.cls == "stable", fin.margin)
+        if best is None or key > best[0]:
+            best = (key, t, q_body, final_tips, bad, fin)
+    if best is None:
+        return None
+    (_, margin), t, q_body, final_tips, bad, fin = best
+
+    # Phase A: the body turns level and moves by t; support feet stay put in L.
+    way = [q]
+    for k in range(1, BODY_STEPS + 1):
+        s = k / BODY_STEPS
+        r_s = np.asarray(rpy_to_matrix((1 - s) * roll, (1 - s) * pitch, 0.0))
+        tips_s = (tips_l - s * t) @ r_s  # R_sᵀ (p_L − s·t), row-wise
+        qs, ok = ik_body(model, np.where(sup[:, None], tips_s, tips_b))
+        if not np.all(ok[sup]):
+            why.append(f"body motion unreachable at {s:.2f}")
+            return None
+        qs = qs.reshape(N_LEGS, 3)
+        qs[~sup] = q.reshape(N_LEGS, 3)[~sup]
+        way.append(qs.reshape(18))
+    way[-1] = q_body
+    chunks = [sample_path(np.array(way), v_max, rate_hz)[1]]
+    notes: list[str] = []
+    cur = q_body.copy()
+    cur_tips = tips_in_body(model, cur)
+    down = sup & ~bad
+
+    # Phase B: the legs in the air go down together (they carry no load).
+    air = np.flatnonzero(~sup)
+    if len(air):
+        found = _reachable_leg_path(model, cur_tips, air, final_tips)
+        if found is None:
+            why.append("a leg in the air cannot be put down")
+            return None
+        qs = found[1].reshape(4, N_LEGS, 3)
+        qs[:, down] = cur.reshape(N_LEGS, 3)[down]
+        qs = qs.reshape(4, 18)
+        chunks.append(sample_path(np.vstack([cur, qs]), v_max, rate_hz)[1][1:])
+        cur = qs[-1].copy()
+        down[air] = True
+    # Phase C: support feet in their critical band, one at a time, if the rest holds.
+    placed = [int(i) for i in air]
+    for leg in np.flatnonzero(bad):
+        rest = down.copy()
+        rest[leg] = False
+        if rest.sum() < 3 or stability.classify(model, cur, zero, rest).cls == "unstable":
+            notes.append(f"leg {int(leg)} left in its critical band: lifting it is unstable")
+            continue
+        found = _reachable_leg_path(model, tips_in_body(model, cur), np.array([leg]),
+                                    final_tips)
+        if found is None:
+            notes.append(f"leg {int(leg)} left in its critical band: step unreachable")
+            continue
+        qs = found[1]
+        steps = np.repeat(cur[None], 4, axis=0)
+        steps[:, 3 * leg:3 * leg + 3] = qs[:, 3 * leg:3 * leg + 3]
+        chunks.append(sample_path(np.vstack([cur, steps]), v_max, rate_hz)[1][1:])
+        cur = steps[-1].copy()
+        down[leg] = True
+        placed.append(int(leg))
+    samples = np.vstack(chunks)
+    final_cls = stability.classify(model, cur, zero, np.ones(N_LEGS, dtype=bool))
+    return BodyRecovery(samples=samples, final=cur, shift=t,
+                        placed=placed, cls=final_cls.cls, margin=float(final_cls.margin),
+                        duration=(len(samples) - 1) / rate_hz, notes=notes)
+
+
+def _boxes(model: RobotModel, critical: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Tip boxes of eq. 6.4 in B, (6, 3) low and high; ``critical``: shrunk by eq. 6.8's band."""
+    o = np.asarray(model.nominal_tips, dtype=float)
+    half = np.asarray(model.constraints.tip_box, dtype=float)
+    if critical:
+        half = half - model.critical.tip_margin
+    return o - half, o + half
