@@ -125,6 +125,13 @@ def part_latency(args) -> None:
         close_quietly(s)
         up.stop()
     lat = np.array([e["latency_s"] for e in events if e["event"] == "executing"])
+    for e in events:  # what did not go the fast way, and why
+        if e["event"] == "planned" and e.get("execution") != "body":
+            print(f"planned as {e.get('execution')}: feet-fixed recovery refused: "
+                  f"{e.get('body_why')}")
+        elif e["event"] == "failed":
+            print(f"failed ({e.get('execution')}): {e.get('reason')}; last "
+                  f"{e.get('last_class')} {e.get('violations')}")
     rec = [e for e in events if e["event"] == "recovered"]
     crit = [e for e in events if e["event"] == "critical"]
     print(f"\n{args.robot}: {args.trials} shoves, {len(crit)} critical events, "
@@ -136,8 +143,12 @@ def part_latency(args) -> None:
               f"{np.percentile(lat, 99) * 1e3:.1f} ms | {lat.max() * 1e3:.1f} ms |")
     if rec:
         r = np.array([e["recovery_s"] for e in rec])
-        print(f"\nrecovery time (critical → stable at the root): median {np.median(r):.2f} s, "
-              f"max {r.max():.2f} s")
+        how = {}
+        for e in rec:
+            how[e.get("execution", "?")] = how.get(e.get("execution", "?"), 0) + 1
+        print(f"\nrecovery time (critical → stable): median {np.median(r):.2f} s, p90 "
+              f"{np.percentile(r, 90):.2f} s, max {r.max():.2f} s; within 2 s: "
+              f"{int(np.sum(r <= 2.0))}/{len(crit)} critical events; executed as {how}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -735,14 +735,38 @@ def load_results(out: Path) -> dict[str, Any]:
         try:
             return dict(json.loads(p.read_text()))
         except (OSError, ValueError):
-            log.warning("%s unreadable: starting a new one", p)
+            keep = p.with_name(f"results.json.unreadable-{int(time.time())}")
+            with contextlib.suppress(OSError):
+                os.replace(p, keep)
+            log.warning("%s unreadable: kept as %s, starting a new one", p, keep.name)
     return {}
 
 
 def save_results(out: Path, results: dict[str, Any]) -> None:
+    """Write results.json atomically (a crash never leaves half a file) and the report."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
+    tmp = out / f".results.json.{os.getpid()}"
+    tmp.write_text(json.dumps(results, indent=1, default=_json_default))
+    os.replace(tmp, out / "results.json")
     report.write_report(out, results)
+
+
+def store_result(out: Path, keys: tuple[str, ...], value: dict[str, Any]) -> dict[str, Any]:
+    """results[k0][k1]… = value, read-modify-written under a lock on the directory, so
+    experiments run side by side into the same directory (one per platform) keep each
+    other's results."""
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".results.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        results = load_results(out)
+        node = results
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+        node[keys[-1]] = value
+        save_results(out, results)
+    return results
 
 
 def _json_default(o: object) -> object:
@@ -767,7 +791,6 @@ def cmd_leg_slip(args: argparse.Namespace, argv: list[str]) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     model = load_model(args.robot)
-    results = load_results(out)
     if args.events is not None:
         plans = campaign_plans(model, args.events, args.seed)
         section, tag = "campaign", "campaign"
@@ -776,10 +799,11 @@ def cmd_leg_slip(args: argparse.Namespace, argv: list[str]) -> int:
         plans = protocol_plans(model, args.repeats, args.friction, legs)
         section, tag = "leg_slip", "leg-slip"
     for arm in _arms(args.stabiliser):
-        res = run_leg_slip(args.robot, arm, plans, out, args.observe_cycles, tag)
+        res = run_leg_slip(args.robot, arm, plans, out, args.observe_cycles,
+                           f"{tag}-{args.robot}" if section == "campaign" else tag)
         res.update(command=_command(argv), seed=args.seed if args.events is not None else None)
-        results.setdefault(section, {})[arm] = res
-        save_results(out, results)
+        store_result(out, ("campaign", args.robot, arm) if section == "campaign"
+                     else (section, arm), res)
     print(f"experiment leg-slip: report in {out / 'report.md'}", flush=True)
     return 0
 
@@ -787,7 +811,6 @@ def cmd_leg_slip(args: argparse.Namespace, argv: list[str]) -> int:
 def cmd_incline(args: argparse.Namespace, argv: list[str]) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = load_results(out)
     for arm in _arms(args.stabiliser):
         for angle in args.slope_deg:
             res = run_incline(args.robot, arm, angle, out, args.distance)
@@ -795,8 +818,7 @@ def cmd_incline(args: argparse.Namespace, argv: list[str]) -> int:
             log.info("incline %s %g°: σpitch %.2f° (on the slope %.2f°), reached x %.2f m",
                      arm, angle, res["sigma_pitch_truth_deg"],
                      res["sigma_pitch_truth_on_slope_deg"], res["reached_x"])
-            results.setdefault("incline", {}).setdefault(arm, {})[f"{angle:g}"] = res
-            save_results(out, results)
+            store_result(out, ("incline", arm, f"{angle:g}"), res)
     print(f"experiment incline: report in {out / 'report.md'}", flush=True)
     return 0
 
@@ -808,13 +830,13 @@ def all_plan(quick: bool) -> dict[str, Any]:
         camp = ["leg-slip", "--robot", "phantomx_long", "--stabiliser", "both", "--events", "4",
                 "--seed", "1"]
         inc = ["incline", "--robot", "phantomx", "--stabiliser", "both", "--slope-deg", "10"]
-    else:
-        slip = ["leg-slip", "--robot", "phantomx_long", "--stabiliser", "both", "--repeats", "3"]
-        camp = ["leg-slip", "--robot", "phantomx_long", "--stabiliser", "both", "--events", "60",
-                "--seed", "1"]
-        inc = ["incline", "--robot", "phantomx", "--stabiliser", "both", "--slope-deg", "5",
-               "10", "15", "20"]
-    return {"commands": [slip, camp, inc], "quick": quick}
+        return {"commands": [slip, camp, inc], "quick": quick}
+    slip = ["leg-slip", "--robot", "phantomx_long", "--stabiliser", "both", "--repeats", "3"]
+    camps = [["leg-slip", "--robot", robot, "--stabiliser", "both", "--events", "100",
+              "--seed", "1"] for robot in ("phantomx_long", "phantomx")]
+    inc = ["incline", "--robot", "phantomx", "--stabiliser", "both", "--slope-deg", "5",
+           "10", "15", "20"]
+    return {"commands": [slip, *camps, inc], "quick": quick}
 
 
 def cmd_all(args: argparse.Namespace, argv: list[str]) -> int:

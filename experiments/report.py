@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -298,8 +299,7 @@ def report_body(out: Path, results: dict[str, Any], heading: str = "##",
             if key in slip:
                 parts += [f"Events, {ARM_NAME[key].lower()} (recording `{slip[key]['recording']}`,"
                           f" {slip[key]['wall_s']:.0f} s):", "", table_events(slip[key]), ""]
-    camp = results.get("campaign", {})
-    if camp:
+    for camp in _campaigns(results):
         arm0 = next(iter(camp.values()))
         parts += [f"{heading} Randomised leg-slip campaign ({arm0['robot']}, seed "
                   f"{arm0.get('seed')})", "",
@@ -307,7 +307,7 @@ def report_body(out: Path, results: dict[str, Any], heading: str = "##",
                   "(tripod / ripple / wave), stride (0.5–1 × default) and cycle time "
                   "(0.8–1.25 × default) drawn at random. 95 % CIs: Wilson for proportions, "
                   "bootstrap over events for σ. Command(s): " + _commands(camp),
-                  "", table_9_1(camp), "", table_9_2(camp), ""]
+                  "", table_9_1(camp), "", table_9_2(camp), "", table_stabiliser(camp), ""]
         for key in ("on", "off") if events else ():
             if key in camp:
                 parts += [f"Events, {ARM_NAME[key].lower()}:", "", table_events(camp[key]), ""]
@@ -320,6 +320,50 @@ def report_body(out: Path, results: dict[str, Any], heading: str = "##",
         if name:
             parts += [f"![incline]({name})", ""]
     return "\n".join(parts)
+
+
+def _campaigns(results: dict[str, Any]) -> list[dict[str, dict[str, Any]]]:
+    """The campaigns' arms per platform ({robot: {arm: run}}; an older file: {arm: run})."""
+    camp = results.get("campaign", {})
+    if not camp:
+        return []
+    if any(k in ("on", "off") for k in camp):
+        return [camp]
+    return [camp[r] for r in sorted(camp, key=lambda r: (r != "phantomx_long", r)) if camp[r]]
+
+
+def table_stabiliser(arms: dict[str, dict[str, Any]]) -> str:
+    """What the stabiliser did: recoveries by execution, recovery time, reaction latency."""
+    on = arms.get("on")
+    if not on:
+        return ""
+    ev = [s for e in on.get("events", []) for s in e.get("stabiliser", [])]
+    crit = [s for s in ev if s["event"] == "critical"]
+    rec = [s for s in ev if s["event"] == "recovered"]
+    lat = [s["latency_s"] for s in ev if s["event"] == "executing" and "latency_s" in s]
+    how: dict[str, int] = {}
+    for s in ev:
+        if s["event"] == "planned":
+            how[s.get("execution", "?")] = how.get(s.get("execution", "?"), 0) + 1
+    drag = [s["drag_m"] for s in ev if s["event"] == "planned" and "drag_m" in s]
+    if not crit:
+        return "The stabiliser saw no critical state."
+    r = np.array([s["recovery_s"] for s in rec]) if rec else np.zeros(0)
+    rows = ["| stabiliser (arm on) | value |", "|---|---|",
+            f"| critical events | {len(crit)} |",
+            f"| recovered (stable again) | {len(rec)} |",
+            f"| executions | {', '.join(f'{k} {v}' for k, v in sorted(how.items()))} |"]
+    if len(r):
+        rows += [f"| recovery time median / p90 / max | {np.median(r):.2f} / "
+                 f"{np.percentile(r, 90):.2f} / {r.max():.2f} s |",
+                 f"| recovered within 2 s | {int(np.sum(r <= 2.0))} of {len(crit)} critical |"]
+    if lat:
+        rows.append(f"| reaction latency p50 / p99 | {np.median(lat) * 1e3:.1f} / "
+                    f"{np.percentile(lat, 99) * 1e3:.1f} ms |")
+    if drag:
+        rows.append(f"| support drag of the thesis's p_s, median / max | "
+                    f"{np.median(drag) * 1e3:.0f} / {max(drag) * 1e3:.0f} mm |")
+    return "\n".join(rows)
 
 
 def _commands(arms: dict[str, dict[str, Any]]) -> str:
@@ -380,16 +424,18 @@ def write_results_md(path: Path, out: Path, results: dict[str, Any], plan: dict[
     rel = out.relative_to(REPO) if out.is_relative_to(REPO) else out
     label = ("**Short run** (`--quick`): fewer events and one slope angle than the published "
              "campaign — the numbers below are real but have wide confidence intervals. The "
-             "full campaign is `hexapod experiment all` (≈ 1 h of simulated walking)."
-             if quick else "Full campaign.")
+             "full campaign is `hexapod experiment all` (≈ 2 h of simulated walking)."
+             if quick else "The published campaign: ≥ 100 randomised events per platform and "
+             "arm, the thesis's 18-event protocol per arm, four slope angles per arm.")
     lines = ["# Results of the thesis §9 experiments", "", label, "",
              f"Regenerate: `{command}` (writes {rel}/ and this file). It runs:", ""]
     lines += [f"- `hexapod experiment {' '.join(c)} --out {rel}`" for c in plan["commands"]]
-    lines += ["", "Full campaign (not run here for time): `hexapod experiment all`, i.e. "]
-    from experiments.main import all_plan
+    if quick:
+        from experiments.main import all_plan
 
-    lines += [f"- `hexapod experiment {' '.join(c)}`" for c in all_plan(False)["commands"]]
-    seeds = sorted({str(a.get("seed")) for a in results.get("campaign", {}).values()})
+        lines += ["", "Full campaign: `hexapod experiment all`, i.e. "]
+        lines += [f"- `hexapod experiment {' '.join(c)}`" for c in all_plan(False)["commands"]]
+    seeds = sorted({str(a.get("seed")) for c in _campaigns(results) for a in c.values()})
     lines += ["", f"Seeds: campaign draws `--seed {', '.join(seeds) or '1'}`; the simulator "
               "runs with `--seed 0` (its default: IMU noise and bus timing). The protocol "
               "arms are deterministic in their plan; the physics runs in real time against "
