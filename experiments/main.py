@@ -748,7 +748,10 @@ def save_results(out: Path, results: dict[str, Any]) -> None:
     tmp = out / f".results.json.{os.getpid()}"
     tmp.write_text(json.dumps(results, indent=1, default=_json_default))
     os.replace(tmp, out / "results.json")
-    report.write_report(out, results)
+    try:
+        report.write_report(out, results)
+    except Exception:  # the data is safe; `hexapod experiment all --report-only` redoes it
+        log.exception("report.md not written (results.json is)")
 
 
 def store_result(out: Path, keys: tuple[str, ...], value: dict[str, Any]) -> dict[str, Any]:

@@ -125,6 +125,38 @@ def test_slip_and_overloads() -> None:
 
 
 @pytest.mark.slow
+def test_results_of_side_by_side_runs_are_all_kept(tmp_path) -> None:
+    """Two platforms' campaigns write into one directory from two processes: each
+    read-modify-write is locked, so neither loses the other's results; an unreadable
+    file is kept aside, never overwritten."""
+    import multiprocessing as mp
+
+    from experiments.main import load_results, store_result
+
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_store_many, args=(tmp_path, robot)) for robot in ("a", "b")]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+        assert p.exitcode == 0
+    res = load_results(tmp_path)
+    assert {r: sorted(res["campaign"][r]) for r in ("a", "b")} == {
+        "a": [f"arm{i}" for i in range(10)], "b": [f"arm{i}" for i in range(10)]}
+    assert not list(tmp_path.glob(".results.json.*"))  # no temporary file left behind
+    (tmp_path / "results.json").write_text("{not json")
+    store_result(tmp_path, ("leg_slip", "on"), {"robot": "a", "events": []})
+    kept = list(tmp_path.glob("results.json.unreadable-*"))
+    assert len(kept) == 1 and kept[0].read_text() == "{not json"
+
+
+def _store_many(out, robot: str) -> None:
+    from experiments.main import store_result
+
+    for i in range(10):
+        store_result(out, ("campaign", robot, f"arm{i}"), {"robot": robot, "events": []})
+
+
 def test_experiment_end_to_end(tmp_path) -> None:
     env = {"HEXAPOD_RUN_DIR": str(tmp_path / "run")}
     out = tmp_path / "out"

@@ -69,7 +69,14 @@ def test_pause_resume_and_bad_requests(router: str, zsession) -> None:
         ok, err = control(zsession, op="set_nominal", joints=[math.nan] * 18)
         assert not ok and "joints" in err
         q = nominal_joints(load_model("phantomx"))
-        ok, reply = control(zsession, op="set_nominal", joints=[float(v) for v in q])
+        ok, err = control(zsession, op="set_nominal", joints=[float(v) for v in q],
+                          nominal=[0.0] * 18)
+        assert not ok and "not below the body" in err  # the nominal is validated too
+        ok, err = control(zsession, op="set_nominal", joints=[float(v) for v in q],
+                          level="yes")
+        assert not ok and "level" in err
+        ok, reply = control(zsession, op="set_nominal", joints=[float(v) for v in q],
+                            nominal=[float(v) for v in q], level=True)
         assert ok, reply
 
         ok, reply = control(zsession, op="resume")
