@@ -339,6 +339,17 @@ def table_stabiliser(arms: dict[str, dict[str, Any]]) -> str:
         return ""
     ev = [s for e in on.get("events", []) for s in e.get("stabiliser", [])]
     crit = [s for s in ev if s["event"] == "critical"]
+    # A critical state within 2 s of its event window's end, with no outcome in the window,
+    # is censored (what followed was not recorded), not a failure.
+    censored = 0
+    cycles = float(on.get("observe_cycles", 3.0))
+    for e in on.get("events", []):
+        end = cycles * float(e.get("gait", {}).get("cycle_time", 0.0))
+        st = e.get("stabiliser", [])
+        for k, s in enumerate(st):
+            if s["event"] == "critical" and s["at_s"] > end - 2.0 and not any(
+                    x["event"] in ("recovered", "failed") for x in st[k + 1:]):
+                censored += 1
     rec = [s for s in ev if s["event"] == "recovered"]
     lat = [s["latency_s"] for s in ev if s["event"] == "executing" and "latency_s" in s]
     how: dict[str, int] = {}
@@ -352,11 +363,15 @@ def table_stabiliser(arms: dict[str, dict[str, Any]]) -> str:
     rows = ["| stabiliser (arm on) | value |", "|---|---|",
             f"| critical events | {len(crit)} |",
             f"| recovered (stable again) | {len(rec)} |",
+            f"| attempts that failed (not stable 2 s after the last command) | "
+            f"{sum(1 for s in ev if s['event'] == 'failed')} |",
             f"| executions | {', '.join(f'{k} {v}' for k, v in sorted(how.items()))} |"]
     if len(r):
         rows += [f"| recovery time median / p90 / max | {np.median(r):.2f} / "
                  f"{np.percentile(r, 90):.2f} / {r.max():.2f} s |",
-                 f"| recovered within 2 s | {int(np.sum(r <= 2.0))} of {len(crit)} critical |"]
+                 f"| recovered within 2 s | {int(np.sum(r <= 2.0))} of {len(crit) - censored} "
+                 f"critical with an outcome in the window ({censored} more censored at its "
+                 "end) |"]
     if lat:
         rows.append(f"| reaction latency p50 / p99 | {np.median(lat) * 1e3:.1f} / "
                     f"{np.percentile(lat, 99) * 1e3:.1f} ms |")

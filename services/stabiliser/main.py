@@ -125,6 +125,8 @@ class Stabiliser:
         self.restep = restep
         self.step_height = min(0.045, 0.3 * model.constraints.tip_box[2])
         self._c_init: dict[int, np.ndarray] = {}
+        self._pause = None  # the pause query in flight (gait_request), and its reply
+        self._paused: dict | None = None
 
     # -- zenoh side ---------------------------------------------------------------------------
 
@@ -143,14 +145,22 @@ class Stabiliser:
     def event(self, name: str, **fields) -> None:
         self.event_pub.put(msg.STABILISER_EVENT.encode(t=time.monotonic(), event=name, **fields))
 
-    def gait(self, op: str, **fields) -> dict | None:
+    def gait_request(self, op: str, **fields):
+        """Send a gait/control query now; its replies are read by :meth:`gait_reply`."""
         payload = msg.GAIT_CONTROL.encode(op=op, owner="stabiliser", **fields)
-        for r in self.session.get(self.keys.gait_control, payload=payload, timeout=1.0):
+        return op, self.session.get(self.keys.gait_control, payload=payload, timeout=1.0)
+
+    def gait_reply(self, request) -> dict | None:
+        op, replies = request
+        for r in replies:
             if r.ok is not None:
                 return msg.unpack(r.ok.payload.to_bytes())
             self.log.warning("gait %s refused: %s", op, r.err.payload.to_bytes().decode())
             return None
         return None  # no gait running (a standing robot): nothing to pause
+
+    def gait(self, op: str, **fields) -> dict | None:
+        return self.gait_reply(self.gait_request(op, **fields))
 
     # -- the worker -----------------------------------------------------------------------------
 
@@ -170,6 +180,10 @@ class Stabiliser:
 
     def handle_critical(self, arrived: float, m: dict, stop: threading.Event) -> None:
         self.counts["critical"] += 1
+        # The pause query goes first and is on its way while the recovery is planned; its
+        # reply is awaited just before the first command (the gait must have stopped).
+        self._pause = self.gait_request("pause") if self.planner is not None else None
+        self._paused = None
         trigger = {"class": m["class"], "violations": m["violations"], "state_seq": m["seq"],
                    "margin": m["margin"]}
         self.event("critical", **trigger)
@@ -179,7 +193,6 @@ class Stabiliser:
             self.event("observed", **trigger)
             self.cooldown_until = time.monotonic() + COOLDOWN_S
             return
-        paused = self.gait("pause")
         state = m
         hand = None
         for attempt in range(1, MAX_ATTEMPTS + 1):
@@ -189,6 +202,7 @@ class Stabiliser:
             with self.newest_lock:
                 state = self.newest or state
             arrived = time.monotonic()
+        paused = self._await_pause()
         if hand is not None and paused is not None:
             here, nominal = hand
             self.gait("set_nominal", joints=[float(v) for v in here],
@@ -196,6 +210,11 @@ class Stabiliser:
         if paused is not None:
             self.gait("resume")
         self.cooldown_until = time.monotonic() + COOLDOWN_S
+
+    def _await_pause(self) -> dict | None:
+        if self._pause is not None:
+            self._paused, self._pause = self.gait_reply(self._pause), None
+        return self._paused
 
     def nominal(self, k: int) -> np.ndarray:
         """c_init(β) of the trees' inclination k (§8.3): the stance the gait walks on with."""
@@ -253,6 +272,7 @@ class Stabiliser:
                                       tips_in_body(self.model, self.nominal(k)), self.v_max,
                                       COMMAND_RATE, why)
         streamer = None
+        self._await_pause()
         if body is not None:
             streamer = self.stream(body.samples, attempt, arrived, t_plan, False, stop)
         plan = self.planner.plan(q, (roll, pitch), support)  # p_s, eq. 8.3
@@ -280,6 +300,7 @@ class Stabiliser:
             samples = sample_path(plan.path, self.v_max, COMMAND_RATE)[1]
             here = plan.path[-1]
         if streamer is None:
+            self._await_pause()
             streamer = self.stream(samples, attempt, arrived, t_plan, plan.fallback, stop)
         self.event("planned", attempt=attempt, nn_s=plan.nn_s, plan_s=plan.plan_s,
                    fallback=plan.fallback, from_unstable=plan.from_unstable,
