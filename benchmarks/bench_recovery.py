@@ -119,7 +119,10 @@ def part_latency(args) -> None:
             time.sleep(2.0)
             ctl(op="plate", leg=2, friction=0.05)
             time.sleep(1.0)
-            ctl(op="push", force=[0.0, -15.0 if k % 2 else 15.0, 0.0], duration=0.4)
+            # 15, 20, 25 N in turn, alternating sides: how hard a shove must be for the
+            # plate foot to slide far enough depends on how it sits, so mix them.
+            f = (15.0, 20.0, 25.0)[(k // 2) % 3] * (-1.0 if k % 2 else 1.0)
+            ctl(op="push", force=[0.0, f, 0.0], duration=0.4)
             time.sleep(6.0)
     finally:
         close_quietly(s)

@@ -209,3 +209,16 @@ def test_body_recovery_refuses_what_it_cannot_hold() -> None:
     assert plan_body_recovery(model, q, (0.0, -0.07, 0.0), sup, np.zeros((6, 3)), 4.0, 50.0,
                               why) is None
     assert why == ["fewer than three support legs"]
+
+
+@pytest.mark.parametrize("pitch_deg", PITCHES)
+def test_target_is_where_the_planned_path_ends(setup, pitch_deg: float) -> None:
+    """The stabiliser re-steps to planner.target's root before p_s is planned: it must be
+    the root p_s ends at."""
+    _model, _trees, planner = setup
+    incl = (0.0, math.radians(pitch_deg))
+    for q in critical_states(_model, pitch_deg, 5, seed=7):
+        k, s_near, root = planner.target(q, incl, [True] * 6)
+        plan = planner.plan(q, incl, [True] * 6)
+        assert (k, s_near) == (plan.inclination, plan.s_near)
+        np.testing.assert_array_equal(root, plan.path[-1])

@@ -10,9 +10,9 @@ pauses the gait (``gait/control`` — from then on it alone commands the servos)
 2. meanwhile plans the thesis's p_s = p_c ∪ p_near,r (services/stabiliser/recovery.py:
    nearest tree node, RRTConnect within 0.5 s, the tree path to the root) and reports it
    (``planned``: timings, fallback, and ``drag_m``, how far executing it would drag the
-   support feet). When no feet-fixed recovery exists, p_s is executed instead: by
-   re-stepping one leg at a time when it would drag feet (services/stabiliser/
-   restep.py), node by node otherwise;
+   support feet). When no feet-fixed recovery exists, the robot re-steps one leg at a
+   time to the root p_s ends at (services/stabiliser/restep.py; the root comes from the
+   nearest-neighbour search, so the steps start before p_c is planned);
 3. streams the samples on ``servo/cmd`` within the servos' speed limits, waits for a
    stable state and hands the servos back to the gait (``set_nominal``: where the robot
    stands now, and c_init(β) as the stance to walk on — the gait's next swings carry the
@@ -57,9 +57,6 @@ SPEED_FRACTION = 0.4  # of the AX-18A no-load speed: fast, with torque left to c
 SETTLE_TIMEOUT_S = 2.0  # after the last command, the state must be stable by then
 COOLDOWN_S = 0.5  # after handing back, states need this long to reflect the new stance
 MAX_ATTEMPTS = 2
-# A joint-space path that deforms the support footprint by more than this would drag a
-# foot: such a recovery is executed by re-stepping (services/stabiliser/restep.py).
-DRAG_TOL = 0.010
 
 
 def ground_roll_pitch(rpy: list[float], tips: list[list[float]], support: list[bool]
@@ -272,34 +269,36 @@ class Stabiliser:
                                       tips_in_body(self.model, self.nominal(k)), self.v_max,
                                       COMMAND_RATE, why)
         streamer = None
-        self._await_pause()
+        execution, order, skipped = "path", [], []
         if body is not None:
+            self._await_pause()
             streamer = self.stream(body.samples, attempt, arrived, t_plan, False, stop)
+            execution, samples, here = "body", body.samples, body.final
+        elif self.restep:
+            # No body pose over these feet holds: step each leg to the root p_s will end at
+            # (the nearest node's tree root — a millisecond of search, so the steps start
+            # before p_c is planned; they do not use it).
+            _k, _near, root = self.planner.target(q, (roll, pitch), support)
+            step = plan_restep(self.model, q, root, rpy, sup, self.step_height, self.v_max,
+                               COMMAND_RATE)
+            samples = step.samples
+            if step.skipped:  # legs that could not step: finish along the straight line
+                _t, tail = sample_path(np.vstack([samples[-1], root]), self.v_max,
+                                       COMMAND_RATE)
+                samples = np.vstack([samples, tail[1:]])
+            execution, order, skipped, here = "restep", step.order, step.skipped, root
+            self._await_pause()
+            streamer = self.stream(samples, attempt, arrived, t_plan, False, stop)
         plan = self.planner.plan(q, (roll, pitch), support)  # p_s, eq. 8.3
         drag = support_drag(self.model, plan.path, sup)
-        execution, order, skipped = "path", [], []
         body_fields: dict = {"body_why": why[-4:]}
         if body is not None:
-            execution = "body"
-            samples = body.samples
-            here = body.final
             body_fields = {"body_placed": body.placed, "body_shift_m": [float(v) for v in
                                                                          body.shift],
                            "body_class": body.cls, "body_notes": body.notes}
-        elif self.restep and drag > DRAG_TOL:
-            step = plan_restep(self.model, plan.path[0], plan.path[-1], rpy, sup,
-                               self.step_height, self.v_max, COMMAND_RATE)
-            samples = step.samples
-            if step.skipped:  # legs that could not step: finish along the straight line
-                _t, tail = sample_path(np.vstack([samples[-1], plan.path[-1]]), self.v_max,
-                                       COMMAND_RATE)
-                samples = np.vstack([samples, tail[1:]])
-            execution, order, skipped = "restep", step.order, step.skipped
-            here = plan.path[-1]
-        else:
+        if streamer is None:  # --thesis-execution: p_s node by node, as §8.4.1
             samples = sample_path(plan.path, self.v_max, COMMAND_RATE)[1]
             here = plan.path[-1]
-        if streamer is None:
             self._await_pause()
             streamer = self.stream(samples, attempt, arrived, t_plan, plan.fallback, stop)
         self.event("planned", attempt=attempt, nn_s=plan.nn_s, plan_s=plan.plan_s,

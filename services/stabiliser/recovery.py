@@ -111,6 +111,21 @@ class RecoveryPlanner:
         j = int(order[int(np.argmax(ok))])
         return int(ids[j]), float(dist[j])
 
+    def target(self, joints: np.ndarray, inclination_rp: tuple[float, float],
+               support: np.ndarray | list[bool] | None = None) -> tuple[int, int, np.ndarray]:
+        """(inclination index, s_near, its tree's root joints): where p_s will end, from the
+        nearest-neighbour search alone (a millisecond; :meth:`plan` adds p_c)."""
+        q = np.asarray(joints, dtype=float).reshape(18)
+        roll, pitch = (float(v) for v in inclination_rp)
+        sup = np.ones(6, dtype=bool) if support is None else np.asarray(support, dtype=bool)
+        if sup.sum() < 3:
+            sup = np.ones(6, dtype=bool)
+        codes = self.codes_fn(stability.inclination_matrix(roll, pitch), sup)
+        k = self.trees.nearest_inclination(roll, pitch)
+        s_near, _ = self.nearest(q, k, codes)
+        root = int(self.trees.roots[self.trees.tree[s_near]])
+        return k, s_near, self.trees.nodes[root].copy()
+
     def plan(self, joints: np.ndarray, inclination_rp: tuple[float, float],
              support: np.ndarray | list[bool] | None = None) -> RecoveryPlan:
         """Plan p_s from ``joints`` for ground inclination (roll, pitch) in rad."""
