@@ -222,3 +222,26 @@ def test_target_is_where_the_planned_path_ends(setup, pitch_deg: float) -> None:
         plan = planner.plan(q, incl, [True] * 6)
         assert (k, s_near) == (plan.inclination, plan.s_near)
         np.testing.assert_array_equal(root, plan.path[-1])
+
+
+@pytest.mark.parametrize("robot", ["phantomx", "phantomx_long"])
+def test_body_recovery_puts_a_foot_that_slid_out_of_its_box_back_first(robot: str) -> None:
+    from common.kinematics import ik_body, tips_in_body
+    from services.stabiliser.body import plan_body_recovery
+
+    model = load_model(robot)
+    tips = np.asarray(model.nominal_tips, dtype=float).copy()
+    tips[3, 0] += 1.05 * model.constraints.tip_box[0]  # middle_right slid out of its box
+    q, ok = ik_body(model, tips)
+    assert ok.all()
+    sup = np.ones(6, dtype=bool)
+    assert stability.classify(model, q, np.zeros(3), sup).cls == "unstable"
+    nominal = tips_in_body(model, treelib.c_init(model))
+    rec = plan_body_recovery(model, q, np.zeros(3), sup, nominal, 4.0, 50.0)
+    assert rec is not None and rec.placed[0] == 3
+    assert rec.cls == "stable"
+    np.testing.assert_allclose(tips_in_body(model, rec.final)[3, :2], nominal[3, :2],
+                               atol=1e-6)
+    # It was lifted while the other five held the body: only leg 3 moves in that phase.
+    moving = np.abs(np.diff(rec.samples, axis=0)).reshape(-1, 6, 3).max(axis=2) > 1e-12
+    assert moving[:, 3].any() and not moving[moving[:, 3]][:, [0, 1, 2, 4, 5]].any()

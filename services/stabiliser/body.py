@@ -25,7 +25,7 @@ import numpy as np
 
 from common import stability
 from common.kinematics import ik_body, tips_in_body
-from common.model import N_LEGS, RobotModel
+from common.model import LEG_NAMES, N_LEGS, RobotModel
 from common.quaternion import rpy_to_matrix
 from services.stabiliser.timing import sample_path
 
@@ -88,7 +88,7 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
     ``why`` then collects the reasons, one per candidate pose.
     """
     why = [] if why is None else why
-    q = np.asarray(q, dtype=float).reshape(18)
+    q = q0 = np.asarray(q, dtype=float).reshape(18)
     sup = np.asarray(support, dtype=bool).reshape(N_LEGS)
     if sup.sum() < 3:
         why.append("fewer than three support legs")
@@ -103,6 +103,43 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         return None
     height = -float(np.mean(np.asarray(model.nominal_tips)[:, 2]))
     targets = np.asarray(targets, dtype=float).reshape(N_LEGS, 3)
+    # Phase 0: a support foot that slid out of its box, or so far that its leg cannot
+    # reach it under a level body, is put back first — lifted from where it is and set
+    # down at its target on the ground plane, under the body as it is now — when the
+    # other support feet hold the body meanwhile.
+    first: list[np.ndarray] = []
+    pre_placed: list[int] = []
+    blo, bhi = _boxes(model, critical=False)
+    level_tips = tips_l - np.array([0.0, 0.0, c + height])
+    reach = np.asarray(ik_body(model, level_tips)[1]).reshape(N_LEGS)
+    loose = sup & (~reach | np.any((tips_b < blo) | (tips_b > bhi), axis=1))
+    for leg in np.flatnonzero(loose):
+        rest = sup.copy()
+        rest[leg] = False
+        if rest.sum() < 3:
+            why.append(f"leg {int(leg)} slid: fewer than three other support legs")
+            return None
+        hold = stability.classify(model, q, (roll, pitch, 0.0), rest)
+        own = f"tip_box.{LEG_NAMES[leg]}."
+        if hold.cls == "unstable" and not all(v.startswith(own) for v in hold.violations):
+            why.append(f"leg {int(leg)} slid: the others cannot hold the body "
+                       f"({', '.join(hold.violations)})")
+            return None
+        goal_l = np.array([targets[leg, 0], targets[leg, 1],
+                           a * targets[leg, 0] + b * targets[leg, 1] + c])
+        goals = tips_b.copy()
+        goals[leg] = r_lb.T @ goal_l  # in B as the body is now
+        found = _reachable_leg_path(model, tips_b, np.array([leg]), goals)
+        if found is None:
+            why.append(f"leg {int(leg)} slid: it cannot be put back under the body")
+            return None
+        steps = np.repeat(q[None], 4, axis=0)
+        steps[:, 3 * leg:3 * leg + 3] = found[1][:, 3 * leg:3 * leg + 3]
+        first.append(sample_path(np.vstack([q, steps]), v_max, rate_hz)[1][1:])
+        q = steps[-1].copy()
+        tips_b = tips_in_body(model, q)
+        tips_l[leg] = goal_l
+        pre_placed.append(int(leg))
     centroid = tips_l[sup, :2].mean(axis=0)
     toward = centroid * min(1.0, MAX_SHIFT / max(float(np.linalg.norm(centroid)), 1e-9))
     zero = np.zeros(3)
@@ -164,7 +201,7 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         qs[~sup] = q.reshape(N_LEGS, 3)[~sup]
         way.append(qs.reshape(18))
     way[-1] = q_body
-    chunks = [sample_path(np.array(way), v_max, rate_hz)[1]]
+    chunks = [np.asarray(q0)[None], *first, sample_path(np.array(way), v_max, rate_hz)[1][1:]]
     notes: list[str] = []
     cur = q_body.copy()
     cur_tips = tips_in_body(model, cur)
@@ -184,7 +221,7 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         cur = qs[-1].copy()
         down[air] = True
     # Phase C: support feet in their critical band, one at a time, if the rest holds.
-    placed = [int(i) for i in air]
+    placed = pre_placed + [int(i) for i in air]
     for leg in np.flatnonzero(bad):
         rest = down.copy()
         rest[leg] = False
