@@ -54,26 +54,31 @@ def _plane(points: np.ndarray) -> np.ndarray:
     return coef
 
 
-def _leg_path(start: np.ndarray, goal: np.ndarray, lift: float) -> np.ndarray:
+def _leg_path(start: np.ndarray, goal: np.ndarray, lift: float, lead: float = 0.0
+              ) -> np.ndarray:
     """Lift, carry, place: four tip positions (B). A foot already in the air at least
-    ``lift`` above the goal is carried at its height straight away."""
+    ``lift`` above the goal is carried at its height straight away. ``lead``: the fraction
+    of the way the lift already moves towards the goal (a leg folded in under the body
+    may only rise while it unfolds, as in restep.py)."""
     top = max(start[2], goal[2] + lift)
     if start[2] < goal[2] + lift:
         top = max(start[2], goal[2]) + lift
-    return np.array([start, [start[0], start[1], top], [goal[0], goal[1], top], goal])
+    x, y = start[0] + lead * (goal[0] - start[0]), start[1] + lead * (goal[1] - start[1])
+    return np.array([start, [x, y, top], [goal[0], goal[1], top], goal])
 
 
 def _reachable_leg_path(model: RobotModel, tips: np.ndarray, legs: np.ndarray,
                         goals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Tip paths (4, 6, 3) moving ``legs`` to ``goals`` with the highest clearance the IK
     allows (the standard legs reach little above the stance), and their joints (4, 18)."""
-    for lift in (CLEARANCE, 0.6 * CLEARANCE, 0.3 * CLEARANCE, 0.0):
-        paths = np.repeat(tips[None], 4, axis=0)
-        for leg in legs:
-            paths[:, leg] = _leg_path(tips[leg], goals[leg], lift)
-        qs, ok = ik_body(model, paths)
-        if np.all(ok[:, legs]):
-            return paths, qs
+    for lift in (CLEARANCE, 0.6 * CLEARANCE, 0.3 * CLEARANCE):
+        for lead in (0.0, 0.3, 0.5, 0.7):
+            paths = np.repeat(tips[None], 4, axis=0)
+            for leg in legs:
+                paths[:, leg] = _leg_path(tips[leg], goals[leg], lift, lead)
+            qs, ok = ik_body(model, paths)
+            if np.all(ok[:, legs]):
+                return paths, qs
     return None
 
 
