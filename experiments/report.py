@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from common.model import LEG_NAMES  # noqa: E402
 from experiments import scoring  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 ARM_NAME = {"on": "With stabilisation", "off": "Without stabilisation"}
 ARM_COLOUR = {"on": "tab:green", "off": "tab:red"}  # Fig. 9.5's green and red lines
 THESIS_9_1 = {"on": (0, 0), "off": (3, 6)}  # broken servos, losses of static stability
@@ -442,8 +442,11 @@ def write_results_md(path: Path, out: Path, results: dict[str, Any], plan: dict[
              "full campaign is `hexapod experiment all` (≈ 2 h of simulated walking)."
              if quick else "The published campaign: ≥ 100 randomised events per platform and "
              "arm, the thesis's 18-event protocol per arm, four slope angles per arm.")
-    lines = ["# Results of the thesis §9 experiments", "", label, "",
-             f"Regenerate: `{command}` (writes {rel}/ and this file). It runs:", ""]
+    lines = ["# Results of the thesis §9 experiments", "", label, ""]
+    notes = out / "NOTES.md"  # hand-written findings about these runs, kept with the data
+    if notes.exists():
+        lines += [notes.read_text().strip(), ""]
+    lines += [f"Regenerate: `{command}` (writes {rel}/ and this file). It runs:", ""]
     lines += [f"- `hexapod experiment {' '.join(c)} --out {rel}`" for c in plan["commands"]]
     if quick:
         from experiments.main import all_plan
