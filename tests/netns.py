@@ -116,7 +116,10 @@ class Services:
 
     def stop(self) -> dict[str, int | None]:
         codes = {}
-        for name in reversed(START_ORDER):
+        # Services outside START_ORDER (the stabiliser) first, then the rest in reverse:
+        # every process this started is stopped, none outlives the test.
+        extra = [n for n in self.procs if n not in START_ORDER]
+        for name in [*extra, *reversed(START_ORDER)]:
             p = self.procs.pop(name, None)
             if p is not None:
                 codes[name] = p.stop()

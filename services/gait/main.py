@@ -299,7 +299,9 @@ def main(argv: list[str]) -> int:
         if m["class"] == "unknown":
             return
         with svc.lock:
-            svc.generator.observe_ground(m["tips"], m["rpy"], m["support"])
+            g = svc.generator
+            if g.params is not None and g.params.terrain:  # else nobody uses it
+                g.observe_ground(m["tips"], m["rpy"], m["support"])
 
     session = open_session(connect=args.connect, config_file=args.zenoh_config)
     cmd_pub = session.declare_publisher(keys.servo_cmd, express=True,
