@@ -174,8 +174,10 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         # is (a slope, a step): it stays.
         lo, hi = _boxes(model, critical=True)
         blo, bhi = _boxes(model, critical=False)
-        bad = sup & (np.any((body_tips[:, :2] < lo[:, :2]) | (body_tips[:, :2] > hi[:, :2]),
-                            axis=1) | np.any((body_tips < blo) | (body_tips > bhi), axis=1))
+        # (Judged where the tips are now and where levelling takes them: a tip the state
+        # calls critical stays so on the robot even if levelling nudges it just inside.)
+        bad = sup & (_banded(body_tips, lo, hi) | _banded(tips_b, lo, hi)
+                     | np.any((body_tips < blo) | (body_tips > bhi), axis=1))
         final_tips = np.where(sup[:, None] & ~bad[:, None], body_tips, ground)
         q_final, ok = ik_body(model, final_tips)
         if not np.all(ok):
@@ -250,6 +252,11 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
     return BodyRecovery(samples=samples, final=cur, shift=t,
                         placed=placed, cls=final_cls.cls, margin=float(final_cls.margin),
                         duration=(len(samples) - 1) / rate_hz, notes=notes)
+
+
+def _banded(tips: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(6,) tips outside [lo, hi] in x or y."""
+    return np.any((tips[:, :2] < lo[:, :2]) | (tips[:, :2] > hi[:, :2]), axis=1)
 
 
 def _boxes(model: RobotModel, critical: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -55,6 +55,7 @@ from services.stabiliser.timing import sample_path
 COMMAND_RATE = 50.0  # Hz, as the gait
 SPEED_FRACTION = 0.4  # of the AX-18A no-load speed: fast, with torque left to carry the body
 SETTLE_TIMEOUT_S = 2.0  # after the last command, the state must be stable by then
+BODY_SETTLE_S = 0.6  # the same after a feet-fixed recovery (services/stabiliser/body.py)
 COOLDOWN_S = 0.5  # after handing back, states need this long to reflect the new stance
 MAX_ATTEMPTS = 2
 
@@ -319,7 +320,10 @@ class Stabiliser:
         if stop.is_set():
             return False, None
         done = time.monotonic()
-        while time.monotonic() - done < SETTLE_TIMEOUT_S and not stop.is_set():
+        # A feet-fixed recovery ends where the robot already stands: if that is not stable
+        # at once, waiting longer will not make it so — try again from the new state.
+        settle = BODY_SETTLE_S if execution == "body" else SETTLE_TIMEOUT_S
+        while time.monotonic() - done < settle and not stop.is_set():
             try:
                 t_state, s = self.states.get(timeout=0.1)
             except queue.Empty:
@@ -335,7 +339,7 @@ class Stabiliser:
         with self.newest_lock:
             last = self.newest
         self.event("failed", attempt=attempt, reason="not stable within "
-                   f"{SETTLE_TIMEOUT_S} s of the last command", execution=execution,
+                   f"{settle} s of the last command", execution=execution,
                    last_class=(last or {}).get("class", ""),
                    violations=(last or {}).get("violations", []))
         return False, (here, nominal)
