@@ -114,6 +114,7 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
     # other support feet hold the body meanwhile.
     first: list[np.ndarray] = []
     pre_placed: list[int] = []
+    lo, hi = _boxes(model, critical=True)
     blo, bhi = _boxes(model, critical=False)
     level_tips = tips_l - np.array([0.0, 0.0, c + height])
     reach = np.asarray(ik_body(model, level_tips)[1]).reshape(N_LEGS)
@@ -172,8 +173,6 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         # Support tips outside their box, or in the critical band of its x or y faces (a
         # foot that slid), are re-placed. A tip high or low in its box is where the ground
         # is (a slope, a step): it stays.
-        lo, hi = _boxes(model, critical=True)
-        blo, bhi = _boxes(model, critical=False)
         # (Judged where the tips are now and where levelling takes them: a tip the state
         # calls critical stays so on the robot even if levelling nudges it just inside.)
         bad = sup & (_banded(body_tips, lo, hi) | _banded(tips_b, lo, hi)

@@ -224,7 +224,9 @@ class Stabiliser:
     def stream(self, samples: np.ndarray, attempt: int, arrived: float, t_plan: float,
                fallback: bool, stop: threading.Event) -> threading.Thread:
         """Stream joint samples on servo/cmd at the command rate (a thread, so that p_s can
-        be planned meanwhile); the first command publishes ``executing`` with the latency."""
+        be planned meanwhile), once the gait has answered the pause; the first command
+        publishes ``executing`` with the latency."""
+        self._await_pause()
 
         def run() -> None:
             period = 1.0 / COMMAND_RATE
@@ -272,7 +274,6 @@ class Stabiliser:
         streamer = None
         execution, order, skipped = "path", [], []
         if body is not None:
-            self._await_pause()
             streamer = self.stream(body.samples, attempt, arrived, t_plan, False, stop)
             execution, samples, here = "body", body.samples, body.final
         elif self.restep:
@@ -288,7 +289,6 @@ class Stabiliser:
                                        COMMAND_RATE)
                 samples = np.vstack([samples, tail[1:]])
             execution, order, skipped, here = "restep", step.order, step.skipped, root
-            self._await_pause()
             streamer = self.stream(samples, attempt, arrived, t_plan, False, stop)
         plan = self.planner.plan(q, (roll, pitch), support)  # p_s, eq. 8.3
         drag = support_drag(self.model, plan.path, sup)
@@ -300,7 +300,6 @@ class Stabiliser:
         if streamer is None:  # --thesis-execution: p_s node by node, as §8.4.1
             samples = sample_path(plan.path, self.v_max, COMMAND_RATE)[1]
             here = plan.path[-1]
-            self._await_pause()
             streamer = self.stream(samples, attempt, arrived, t_plan, plan.fallback, stop)
         self.event("planned", attempt=attempt, nn_s=plan.nn_s, plan_s=plan.plan_s,
                    fallback=plan.fallback, from_unstable=plan.from_unstable,
