@@ -215,6 +215,21 @@ def test_liveliness_loss_of_the_gait_holds(
         held = _goal_writes(ax_bus, since=before)
         assert len(held) >= 18
         assert {v for _i, v in held} <= {ax18a.joint_to_ticks(MODEL, i, 0.1) for i in range(18)}
+
+        # A command sent after the loss (a commander that has not learnt of it yet) is
+        # refused, not written, until the gait's token is back.
+        after_hold = time.monotonic()
+        pub.put(_cmd([0.2] * 18, source="gait"))
+        status.wait(lambda m: m["refused"] >= 1, "the late command refused")
+        assert status.last["waiting_for"] == ["gait"], status.last
+        assert not _goal_writes(ax_bus, since=after_hold)
+        token = zsession.liveliness().declare_token(KEYS.alive("gait"))
+        status.wait(lambda m: m["waiting_for"] == [], "the gait's token seen again")
+        applied = status.last["applied"]
+        pub.put(_cmd([0.2] * 18, source="gait"))
+        status.wait(lambda m: m["applied"] > applied, "a command applied once the gait is back")
+        assert status.last["holds"] == 1, status.last
+        token.undeclare()
         pub.undeclare()
     finally:
         assert proc.stop() == 0, proc.output()

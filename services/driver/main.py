@@ -15,8 +15,10 @@ subscriber cannot stall the bus.
 
 Watchdog: if commands stop for 0.5 s after motion, or the liveliness token of a
 commanding service (or of the monitor) disappears, every servo's goal is set to its
-present position (torque stays on). A command that arrives between the loss and the
-hold is dropped; the next one is accepted as usual.
+present position (torque stays on). After a liveliness loss, commands are refused
+until the lost service's token is back: a commander that had not yet learnt of the
+loss (the gait pauses itself ≈ ms later) must not move the legs again, and without the
+monitor nobody watches stability. After a watchdog hold the next command is accepted.
 
 Standard library + pyserial + zenoh + msgpack only (runs on the PandaBoard).
 """
@@ -151,11 +153,14 @@ class Driver:
         self._hold_reason: str | None = None
         self._torque_queries: queue.Queue[zenoh.Query] = queue.Queue(maxsize=16)
         self._seen_alive: set[str] = set()
+        # services whose loss caused a hold and whose token is not back: commands refused
+        self._lost: dict[str, float] = {}
         self._commanders: set[str] = set(COMMANDING_SERVICES | SUPERVISING_SERVICES)
         self.rlog = RateLimitedLog(log)
         # counters (written under _lock by callbacks, read by the bus thread)
         self.accepted = 0
         self.rejected = 0
+        self.refused = 0  # valid commands not followed because a held-for service is lost
         self.applied = 0
         self.holds = 0
         self.polls = 0
@@ -178,6 +183,16 @@ class Driver:
             self.rlog.warning("reject", "servo command rejected: %s", exc)
             return
         with self._lock:
+            lost = dict(self._lost)
+            if lost:
+                self.refused += 1
+        if lost:
+            now = time.monotonic()
+            waiting = ", ".join(f"{s!r} (lost {now - t:.1f} s ago)" for s, t in lost.items())
+            self.rlog.warning("refuse", "servo command refused: holding until %s is back",
+                              waiting)
+            return
+        with self._lock:
             self.accepted += 1
             self._pending = cmd  # only the newest matters: an older goal is already stale
             if cmd.source and cmd.source != "driver":
@@ -195,11 +210,16 @@ class Driver:
                 was_seen = service in self._seen_alive
                 self._seen_alive.discard(service)
                 commanding = service in self._commanders
+                if was_seen and commanding:
+                    self._lost[service] = time.monotonic()
             if was_seen and commanding:
                 self.request_hold(f"liveliness of {service!r} lost")
         else:
             with self._lock:
                 self._seen_alive.add(service)
+                back = self._lost.pop(service, None) is not None
+            if back:
+                log.info("%r is back: commands are accepted again", service)
 
     def on_torque(self, query: zenoh.Query) -> None:
         try:
@@ -326,7 +346,9 @@ class Driver:
 
     def status(self, poll_rate: float) -> dict[str, Any]:
         with self._lock:
-            counts = {"accepted": self.accepted, "rejected": self.rejected, "holds": self.holds}
+            counts = {"accepted": self.accepted, "rejected": self.rejected,
+                      "refused": self.refused, "holds": self.holds,
+                      "waiting_for": sorted(self._lost)}
         bus = self.bank.bus.counters.as_dict()
         return {
             "v": 1,
