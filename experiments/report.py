@@ -22,8 +22,9 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from common.model import LEG_NAMES  # noqa: E402
+from common.model import LEG_NAMES, load_model  # noqa: E402
 from experiments import scoring  # noqa: E402
+from experiments.workspace import slope_room  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ARM_NAME = {"on": "With stabilisation", "off": "Without stabilisation"}
@@ -193,6 +194,25 @@ def table_incline(runs: dict[str, dict[str, dict[str, Any]]]) -> str:
     return "\n".join(rows)
 
 
+def table_slope_room(robot: str, angles: list[float]) -> str:
+    """The tip boxes' room for a body at the nominal height kept level (and pitched 3° up
+    the slope, the edge of the orientation's critical band) with the default stride."""
+    from services.gait.planners import SAFETY, GaitGenerator  # the gait's own bounds
+
+    model = load_model(robot)
+    g = GaitGenerator(model)
+    rows = [f"| slope | stance margin, level body | swing clearance, level body (the gait "
+            f"lifts {g.step_height * 1e3:.0f} mm) | swing clearance, body pitched 3° |",
+            "|---|---|---|---|"]
+    for a in angles:
+        lv = slope_room(model, g.box_lo, g.box_hi, g.stride_lo, g.stride_hi, a, 0.0, SAFETY)
+        p3 = slope_room(model, g.box_lo, g.box_hi, g.stride_lo, g.stride_hi, a, 3.0, SAFETY)
+        reach = "" if lv.reachable else " (a stance tip out of reach)"
+        rows.append(f"| {a:g}° | {lv.stance_margin * 1e3:.0f} mm{reach} "
+                    f"| {lv.swing_clearance * 1e3:.0f} mm | {p3.swing_clearance * 1e3:.0f} mm |")
+    return "\n".join(rows)
+
+
 # --- figures --------------------------------------------------------------------------
 
 
@@ -319,6 +339,14 @@ def report_body(out: Path, results: dict[str, Any], heading: str = "##",
         name = fig_incline(inc, out / "fig_incline.png")
         if name:
             parts += [f"![incline]({name})", ""]
+        robots = sorted({r.get("robot", "phantomx") for arm in inc.values() for r in arm.values()})
+        angles = sorted({float(a) for arm in inc.values() for a in arm})
+        for robot in robots:
+            parts += [f"Room the tip boxes (eq. 6.4 minus the critical band, eq. 6.8) leave "
+                      f"{robot} for a level body over the slope, at the default tripod stride "
+                      "(experiments/workspace.py): the feet span tan(slope) × their spread "
+                      "along it in height, and the swing has to lift above that.", "",
+                      table_slope_room(robot, angles), ""]
     return "\n".join(parts)
 
 

@@ -179,7 +179,8 @@ def test_experiment_end_to_end(tmp_path) -> None:
     assert "10" in results["incline"]["off"]
     text = (out / "report.md").read_text()
     for needle in ("Table 9.1", "Table 9.2", "With stabilisation", "Without stabilisation",
-                   "fig_9_5.png", "Inclination experiment", "fig_incline.png"):
+                   "fig_9_5.png", "Inclination experiment", "fig_incline.png",
+                   "swing clearance, level body"):
         assert needle in text, needle
     assert (out / "fig_9_5.png").stat().st_size > 10_000
     assert (out / "fig_incline.png").stat().st_size > 10_000
