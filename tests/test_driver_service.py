@@ -235,6 +235,35 @@ def test_liveliness_loss_of_the_gait_holds(
         assert proc.stop() == 0, proc.output()
 
 
+def test_liveliness_loss_of_telemetry_holds_but_does_not_refuse(
+    router: str, zsession: zenoh.Session, ax_bus: Any
+) -> None:
+    """Telemetry is not needed to walk: its loss holds the servos, and the next command is
+    followed (no waiting for it to come back, unlike the gait or the monitor)."""
+    status = Inbox(zsession, KEYS.driver_status, unpack)
+    token = zsession.liveliness().declare_token(KEYS.alive("telemetry"))
+    proc = _start_driver(router, ax_bus.path, "--watchdog", "30")
+    try:
+        pub = zsession.declare_publisher(KEYS.servo_cmd)
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline:
+            pub.put(_cmd([0.1] * 18, source="gait"))
+            try:
+                status.wait(lambda m: m["applied"] >= 1, "the command applied", timeout=1.5)
+                break
+            except AssertionError:
+                continue
+        token.undeclare()
+        status.wait(lambda m: m["holds"] >= 1, "a hold after telemetry's token went away")
+        applied = status.last["applied"]
+        pub.put(_cmd([0.2] * 18, source="gait"))
+        status.wait(lambda m: m["applied"] > applied, "the next command applied")
+        assert status.last["refused"] == 0 and status.last["waiting_for"] == [], status.last
+        pub.undeclare()
+    finally:
+        assert proc.stop() == 0, proc.output()
+
+
 def test_torque_queryable(
     router: str, zsession: zenoh.Session, ax_bus: Any, servos: IdealServos
 ) -> None:

@@ -15,10 +15,11 @@ subscriber cannot stall the bus.
 
 Watchdog: if commands stop for 0.5 s after motion, or the liveliness token of a
 commanding service (or of the monitor) disappears, every servo's goal is set to its
-present position (torque stays on). After a liveliness loss, commands are refused
-until the lost service's token is back: a commander that had not yet learnt of the
-loss (the gait pauses itself ≈ ms later) must not move the legs again, and without the
-monitor nobody watches stability. After a watchdog hold the next command is accepted.
+present position (torque stays on). After losing a commander or the monitor, commands
+are refused until its token is back: a commander that had not yet learnt of the loss
+(the gait pauses itself ms later) must not move the legs again, and without the monitor
+nobody watches stability. After a watchdog hold, or the loss of kinematics or
+telemetry, the next command is accepted.
 
 Standard library + pyserial + zenoh + msgpack only (runs on the PandaBoard).
 """
@@ -74,6 +75,11 @@ COMMANDING_SERVICES = frozenset({"gait", "stabiliser"})
 # Kinematics and telemetry are not needed to walk, but the loss of any laptop service
 # means the laptop side is no longer whole (issue 7: hold on the loss of any of them).
 SUPERVISING_SERVICES = frozenset({"monitor", "kinematics", "telemetry"})
+# After losing one of these, commands are refused until it is back: a commander that had
+# not yet learnt of the loss must not move the legs again, and without the monitor (or
+# a dead commander) nobody is watching or steering. Kinematics and telemetry are not
+# needed to walk: after their loss the driver holds, and the next command is followed.
+NEEDED_SERVICES = frozenset(COMMANDING_SERVICES | {"monitor"})
 TEMPERATURE_MAX = 150.0  # SERVO_STATE bound; a servo reporting more is broken anyway
 
 
@@ -156,6 +162,7 @@ class Driver:
         # services whose loss caused a hold and whose token is not back: commands refused
         self._lost: dict[str, float] = {}
         self._commanders: set[str] = set(COMMANDING_SERVICES | SUPERVISING_SERVICES)
+        self._needed: set[str] = set(NEEDED_SERVICES)  # commanders named in commands too
         self.rlog = RateLimitedLog(log)
         # counters (written under _lock by callbacks, read by the bus thread)
         self.accepted = 0
@@ -199,6 +206,7 @@ class Driver:
                 try:
                     self.keys.alive(cmd.source)
                     self._commanders.add(cmd.source)
+                    self._needed.add(cmd.source)
                 except ValueError:
                     pass  # not a service name: nothing to watch
         self.wake.set()
@@ -210,7 +218,7 @@ class Driver:
                 was_seen = service in self._seen_alive
                 self._seen_alive.discard(service)
                 commanding = service in self._commanders
-                if was_seen and commanding:
+                if was_seen and commanding and service in self._needed:
                     self._lost[service] = time.monotonic()
             if was_seen and commanding:
                 self.request_hold(f"liveliness of {service!r} lost")
