@@ -311,7 +311,8 @@ def report_body(out: Path, results: dict[str, Any], heading: str = "##",
                   + _commands(slip),
                   "", "Table 9.1 — broken servos and losses of static stability:", "",
                   table_9_1(slip), "", "Table 9.2 — σ of body roll and pitch about zero (§9.3):",
-                  "", table_9_2(slip), "", "Per leg:", "", table_per_leg(slip), ""]
+                  "", table_9_2(slip), "", table_stabiliser(slip), "", "Per leg:", "",
+                  table_per_leg(slip), ""]
         name = fig_9_5(slip, out / "fig_9_5.png")
         if name:
             parts += [f"![Fig. 9.5]({name})", ""]
