@@ -188,6 +188,19 @@ def test_state_commands_rejections_and_watchdog(
         assert proc.stop() == 0, proc.output()
 
 
+def _first_command_applied(pub: Any, status: Any) -> None:
+    """The driver's subscription may not be matched yet: resend until one is applied."""
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        pub.put(_cmd([0.1] * 18, source="gait"))
+        try:
+            status.wait(lambda m: m["applied"] >= 1, "the command applied", timeout=1.5)
+            return
+        except AssertionError:
+            continue
+    raise AssertionError(f"no command applied within {WAIT} s: {status.last}")
+
+
 def test_liveliness_loss_of_the_gait_holds(
     router: str, zsession: zenoh.Session, ax_bus: Any
 ) -> None:
@@ -196,16 +209,7 @@ def test_liveliness_loss_of_the_gait_holds(
     proc = _start_driver(router, ax_bus.path, "--watchdog", "30")
     try:
         pub = zsession.declare_publisher(KEYS.servo_cmd)
-        # The driver's subscription may not be matched yet: resend until one is applied.
-        deadline = time.monotonic() + WAIT
-        while time.monotonic() < deadline:
-            pub.put(_cmd([0.1] * 18, source="gait"))
-            try:
-                status.wait(lambda m: m["applied"] >= 1, "the command applied", timeout=1.5)
-                break
-            except AssertionError:
-                continue
-        assert status.last["applied"] >= 1, status.last
+        _first_command_applied(pub, status)
         assert status.last["holds"] == 0
         before = time.monotonic()
         token.undeclare()
@@ -245,14 +249,7 @@ def test_liveliness_loss_of_telemetry_holds_but_does_not_refuse(
     proc = _start_driver(router, ax_bus.path, "--watchdog", "30")
     try:
         pub = zsession.declare_publisher(KEYS.servo_cmd)
-        deadline = time.monotonic() + WAIT
-        while time.monotonic() < deadline:
-            pub.put(_cmd([0.1] * 18, source="gait"))
-            try:
-                status.wait(lambda m: m["applied"] >= 1, "the command applied", timeout=1.5)
-                break
-            except AssertionError:
-                continue
+        _first_command_applied(pub, status)
         token.undeclare()
         status.wait(lambda m: m["holds"] >= 1, "a hold after telemetry's token went away")
         applied = status.last["applied"]
