@@ -193,22 +193,22 @@ class Driver:
             lost = dict(self._lost)
             if lost:
                 self.refused += 1
+            else:
+                self.accepted += 1
+                self._pending = cmd  # only the newest matters: an older goal is stale
+                if cmd.source and cmd.source != "driver":
+                    try:
+                        self.keys.alive(cmd.source)
+                        self._commanders.add(cmd.source)
+                        self._needed.add(cmd.source)
+                    except ValueError:
+                        pass  # not a service name: nothing to watch
         if lost:
             now = time.monotonic()
             waiting = ", ".join(f"{s!r} (lost {now - t:.1f} s ago)" for s, t in lost.items())
             self.rlog.warning("refuse", "servo command refused: holding until %s is back",
                               waiting)
             return
-        with self._lock:
-            self.accepted += 1
-            self._pending = cmd  # only the newest matters: an older goal is already stale
-            if cmd.source and cmd.source != "driver":
-                try:
-                    self.keys.alive(cmd.source)
-                    self._commanders.add(cmd.source)
-                    self._needed.add(cmd.source)
-                except ValueError:
-                    pass  # not a service name: nothing to watch
         self.wake.set()
 
     def on_alive(self, sample: zenoh.Sample) -> None:

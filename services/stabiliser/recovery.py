@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -115,20 +116,16 @@ class RecoveryPlanner:
                support: np.ndarray | list[bool] | None = None) -> tuple[int, int, np.ndarray]:
         """(inclination index, s_near, its tree's root joints): where p_s will end, from the
         nearest-neighbour search alone (a millisecond; :meth:`plan` adds p_c)."""
-        q = np.asarray(joints, dtype=float).reshape(18)
-        roll, pitch = (float(v) for v in inclination_rp)
-        sup = np.ones(6, dtype=bool) if support is None else np.asarray(support, dtype=bool)
-        if sup.sum() < 3:
-            sup = np.ones(6, dtype=bool)
-        codes = self.codes_fn(stability.inclination_matrix(roll, pitch), sup)
-        k = self.trees.nearest_inclination(roll, pitch)
+        q, k, codes = self._query(joints, inclination_rp, support)
         s_near, _ = self.nearest(q, k, codes)
         root = int(self.trees.roots[self.trees.tree[s_near]])
         return k, s_near, self.trees.nodes[root].copy()
 
-    def plan(self, joints: np.ndarray, inclination_rp: tuple[float, float],
-             support: np.ndarray | list[bool] | None = None) -> RecoveryPlan:
-        """Plan p_s from ``joints`` for ground inclination (roll, pitch) in rad."""
+    def _query(self, joints: np.ndarray, inclination_rp: tuple[float, float],
+               support: np.ndarray | list[bool] | None
+               ) -> tuple[np.ndarray, int, Callable[[np.ndarray], np.ndarray]]:
+        """(joints, the trees' inclination index, the state classifier for this ground and
+        support; all six legs when fewer than three are given)."""
         q = np.asarray(joints, dtype=float).reshape(18)
         if not np.all(np.isfinite(q)):
             raise ValueError("joints: not finite")
@@ -136,9 +133,13 @@ class RecoveryPlanner:
         sup = np.ones(6, dtype=bool) if support is None else np.asarray(support, dtype=bool)
         if sup.sum() < 3:
             sup = np.ones(6, dtype=bool)
-        incl = stability.inclination_matrix(roll, pitch)
-        codes = self.codes_fn(incl, sup)
-        k = self.trees.nearest_inclination(roll, pitch)
+        codes = self.codes_fn(stability.inclination_matrix(roll, pitch), sup)
+        return q, self.trees.nearest_inclination(roll, pitch), codes
+
+    def plan(self, joints: np.ndarray, inclination_rp: tuple[float, float],
+             support: np.ndarray | list[bool] | None = None) -> RecoveryPlan:
+        """Plan p_s from ``joints`` for ground inclination (roll, pitch) in rad."""
+        q, k, codes = self._query(joints, inclination_rp, support)
         notes: list[str] = []
 
         t0 = time.perf_counter()
