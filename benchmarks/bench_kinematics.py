@@ -67,7 +67,7 @@ def bench_local(model: RobotModel, batch: int, repeats: int) -> list[Row]:
     rows.append(("FK, one configuration", fmt_us(t), "", "tips_in_body, (18,)"))
     t = per_call(lambda: ik_body(model, tips0), 5000, repeats)
     rows.append(("IK, one stance", fmt_us(t), "", "ik_body, (6, 3)"))
-    t = per_call(lambda: h.fk(request), 5000, repeats)
+    t = per_call(lambda: FK_REPLY.encode(**h.fk(FK_REQUEST.decode(request))), 5000, repeats)
     rows.append(("fk handler (decode + FK + encode)", fmt_us(t), "", "no zenoh"))
     t = per_call(lambda: tips_in_body(model, qs), 1, repeats)
     rows.append((f"FK, batch N={batch}", fmt_ms(t), "", f"{t / batch * 1e9:.0f} ns/config"))

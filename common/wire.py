@@ -88,13 +88,15 @@ def on_message(schema: Schema | Tagged, handler: Handler, rejections: Rejections
 
 
 def answer(query: Any, request: Schema | Tagged, handler: QueryHandler,
-           reply: Schema | Tagged, rejections: Rejections, kind: str | None = None) -> None:
+           reply: Schema | Tagged, rejections: Rejections, kind: str | None = None,
+           key: str | None = None) -> None:
     """Answer one query: decode the request, ``handler(req)`` → reply fields, encode with
     ``reply``; a bad request (or a handler's MessageError) gets an error reply whose text
-    says what was wrong."""
+    says what was wrong. ``key``: the concrete key to reply on (a query may use a
+    wildcard, which is no valid reply key); default the query's own."""
     what = kind or request.name
     try:
-        _answer(query, request, handler, reply, rejections, what)
+        _answer(query, request, handler, reply, rejections, what, key)
     finally:
         # The querier gets its final "done" only when the query is dropped: a reference
         # kept by the caller (a loop variable, a queue) would hold its get() open.
@@ -107,7 +109,8 @@ def answer(query: Any, request: Schema | Tagged, handler: QueryHandler,
 
 
 def _answer(query: Any, request: Schema | Tagged, handler: QueryHandler,
-            reply: Schema | Tagged, rejections: Rejections, what: str) -> None:
+            reply: Schema | Tagged, rejections: Rejections, what: str,
+            key: str | None) -> None:
     try:
         req = request.decode(_payload_bytes(query.payload))
         fields = handler(req)
@@ -126,15 +129,16 @@ def _answer(query: Any, request: Schema | Tagged, handler: QueryHandler,
         _reply_err(query, f"internal error: reply: {exc}", rejections.log)
         return
     try:
-        query.reply(query.key_expr, data)
+        query.reply(query.key_expr if key is None else key, data)
     except Exception as exc:  # noqa: BLE001 - the querier may be gone
         rejections.log.debug("%s reply failed: %s", what, exc)
 
 
 def on_query(request: Schema | Tagged, handler: QueryHandler, reply: Schema | Tagged,
-             rejections: Rejections, kind: str | None = None) -> Callable[[Any], None]:
+             rejections: Rejections, kind: str | None = None,
+             key: str | None = None) -> Callable[[Any], None]:
     """A queryable callback around :func:`answer` (for handlers that do not block)."""
-    return lambda query: answer(query, request, handler, reply, rejections, kind)
+    return lambda query: answer(query, request, handler, reply, rejections, kind, key)
 
 
 def _reply_err(query: Any, text: str, log: logging.Logger) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections.abc import Iterator
@@ -13,8 +14,9 @@ import pytest
 
 from common.keys import Keys
 from common.kinematics import nominal_joints, tips_in_body
-from common.messages import FK_REPLY, IK_REPLY, pack, unpack
+from common.messages import DESCRIPTION, FK_REPLY, FK_REQUEST, IK_REPLY, IK_REQUEST, pack
 from common.model import LEG_NAMES, load_model
+from common.wire import Rejections, answer
 from services.kinematics.handlers import KinematicsHandlers, description_dict
 from tests.procs import Proc, free_port, hexapod
 
@@ -62,20 +64,53 @@ BAD_REQUESTS: list[tuple[str, str, bytes | None, str]] = [
 # --- pure handlers ----------------------------------------------------------------------
 
 
+class _Query:
+    """What common.wire.answer needs of a zenoh query."""
+
+    def __init__(self, payload: bytes | None) -> None:
+        self.payload = None if payload is None else _Bytes(payload)
+        self.key_expr = "hexapod/phantomx/kinematics/fk"
+        self.ok: bytes | None = None
+        self.err: str | None = None
+
+    def reply(self, _key: str, data: bytes) -> None:
+        self.ok = data
+
+    def reply_err(self, data: bytes) -> None:
+        self.err = data.decode()
+
+
+class _Bytes:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+def _ask(h: KinematicsHandlers, kind: str, payload: bytes | None) -> bytes | str:
+    """A handler answered as the service answers it: the reply payload, or the error's
+    text."""
+    request, reply = {"fk": (FK_REQUEST, FK_REPLY), "ik": (IK_REQUEST, IK_REPLY)}[kind]
+    q = _Query(payload)
+    answer(q, request, getattr(h, kind), reply, Rejections(logging.getLogger("test")))
+    assert (q.ok is None) != (q.err is None)
+    return q.ok if q.ok is not None else q.err  # type: ignore[return-value]
+
+
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_handlers_good(robot: str) -> None:
     model = load_model(robot)
     h = KinematicsHandlers(model)
-    out = h.fk(pack({"v": 1, "joints": _joints(robot)}))
+    out = _ask(h, "fk", pack({"v": 1, "joints": _joints(robot)}))
     assert isinstance(out, bytes)
     tips = np.array(FK_REPLY.decode(out)["tips"])
     assert np.abs(tips - np.asarray(model.nominal_tips)).max() < 1e-9
-    out = h.ik(pack({"tips": _tips(robot)}))
+    out = _ask(h, "ik", pack({"tips": _tips(robot)}))
     assert isinstance(out, bytes)
     assert np.allclose(IK_REPLY.decode(out)["joints"], _joints(robot), atol=1e-12)
-    assert h.ik(pack({"tips": _far_leg2(robot)})) == "unreachable: legs [2]"
-    desc = unpack(h.description(None))
-    assert desc == unpack(h.description(b"ignored"))
+    assert _ask(h, "ik", pack({"tips": _far_leg2(robot)})) == "unreachable: legs [2]"
+    desc = DESCRIPTION.decode(h.description_payload)
     assert desc["robot"] == robot
 
 
@@ -83,7 +118,7 @@ def test_handlers_good(robot: str) -> None:
                          ids=[b[0] for b in BAD_REQUESTS])
 def test_handlers_bad(name: str, kind: str, payload: bytes | None, expected: str) -> None:
     h = KinematicsHandlers(load_model("phantomx"))
-    out = getattr(h, kind)(payload)
+    out = _ask(h, kind, payload)
     assert isinstance(out, str), name
     assert expected in out
 
@@ -96,7 +131,7 @@ def test_handler_reply_round_trip_is_consistent() -> None:
     qs = nominal_joints(model) + rng.uniform(-0.2, 0.2, size=(20, 18))
     batched = tips_in_body(model, qs)
     for q, expected in zip(qs, batched, strict=True):
-        out = h.fk(pack({"joints": q.tolist()}))
+        out = _ask(h, "fk", pack({"joints": q.tolist()}))
         assert isinstance(out, bytes)
         assert np.array_equal(np.array(FK_REPLY.decode(out)["tips"]), expected)
 
@@ -189,7 +224,7 @@ def test_service_description_matches_model(service: Service) -> None:
     ok, out = service.get(service.keys.description, None)
     assert ok, out
     desc = msgpack.unpackb(out, raw=False)
-    assert desc == unpack(pack(description_dict(model)))
+    assert desc == DESCRIPTION.decode(pack(description_dict(model)))
     assert desc["v"] == 1
     assert desc["robot"] == model.name
     assert desc["legs"] == list(LEG_NAMES)

@@ -1,9 +1,10 @@
 """Pure request handlers of the kinematics service (thesis §4.5, the KinematicSolver).
 
-Each handler takes a query's raw payload (bytes or None) and returns either the reply
-payload (``bytes``) or the text of an error reply (``str``) that says what was wrong
-(DESIGN.md §4: ``joints: expected 18 finite numbers, got 17``, ``unreachable: legs [2]``).
-No zenoh here, so they are unit-testable and the service's main is a thin shell.
+Each handler takes a decoded request (common/messages.py FK_REQUEST / IK_REQUEST) and
+returns the reply's fields; one it cannot answer raises MessageError with the text of
+the error reply (DESIGN.md §4: ``unreachable: legs [2]``). Decoding, encoding and the
+error replies for malformed requests are common/wire.py's, as in every service. No
+zenoh here, so they are unit-testable and the service's main is a thin shell.
 """
 
 from __future__ import annotations
@@ -15,19 +16,8 @@ from typing import Any
 import numpy as np
 
 from common.kinematics import ik_body, nominal_joints, tips_in_body
-from common.messages import (
-    FK_REPLY,
-    FK_REQUEST,
-    IK_REPLY,
-    IK_REQUEST,
-    SCHEMA_VERSION,
-    MessageError,
-    Schema,
-    pack,
-)
+from common.messages import DESCRIPTION, MessageError
 from common.model import RobotModel
-
-Reply = bytes | str  # bytes: the reply payload; str: the text of an error reply
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +27,6 @@ def description_dict(model: RobotModel, calibration_hash: str = "") -> dict[str,
     of the servo calibration in force ("" when there is none: common/calibration.py)."""
     c = model.constraints
     return {
-        "v": SCHEMA_VERSION,
         "robot": model.name,
         "description": model.description,
         "legs": list(model.legs),
@@ -69,40 +58,19 @@ class KinematicsHandlers:
 
     def __init__(self, model: RobotModel, calibration_hash: str = "") -> None:
         self.model = model
-        # The description never changes while the service runs: pack it once.
-        self._description = pack(description_dict(model, calibration_hash))
+        # The description never changes while the service runs: checked and packed once.
+        self.description_payload = DESCRIPTION.encode(**description_dict(model,
+                                                                         calibration_hash))
 
-    def description(self, payload: bytes | None) -> Reply:
-        """Any payload is ignored: the description takes no arguments."""
-        del payload
-        return self._description
-
-    def fk(self, payload: bytes | None) -> Reply:
+    def fk(self, req: dict[str, Any]) -> dict[str, Any]:
         """``{joints[18]}`` → ``{tips[6][3]}`` in B (eq. 4.3, closed form of 4.5–4.7)."""
-        try:
-            req = FK_REQUEST.decode(payload)
-        except MessageError as exc:
-            return str(exc)
-        tips = tips_in_body(self.model, np.asarray(req["joints"], dtype=float))
-        return _encode(FK_REPLY, tips=tips.tolist())
+        return {"tips": tips_in_body(self.model, np.asarray(req["joints"], dtype=float)).tolist()}
 
-    def ik(self, payload: bytes | None) -> Reply:
+    def ik(self, req: dict[str, Any]) -> dict[str, Any]:
         """``{tips[6][3]}`` in B → ``{joints[18]}`` on the knee-up branch, or
         ``unreachable: legs [i, …]`` naming every leg whose target is out of reach or
         needs a joint beyond its limit (never clipped)."""
-        try:
-            req = IK_REQUEST.decode(payload)
-        except MessageError as exc:
-            return str(exc)
         q, ok = ik_body(self.model, np.asarray(req["tips"], dtype=float))
         if not ok.all():
-            return f"unreachable: legs {[int(i) for i in np.flatnonzero(~ok)]}"
-        return _encode(IK_REPLY, joints=q.tolist())
-
-
-def _encode(schema: Schema, **fields: Any) -> Reply:
-    try:
-        return schema.encode(**fields)
-    except MessageError as exc:  # a result outside the wire schema: say so, do not send it
-        log.error("%s: result rejected by the schema: %s", schema.name, exc)
-        return f"internal error: {exc}"
+            raise MessageError(f"unreachable: legs {[int(i) for i in np.flatnonzero(~ok)]}")
+        return {"joints": q.tolist()}

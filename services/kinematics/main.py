@@ -22,40 +22,27 @@ import zenoh
 
 from common import calibration
 from common.keys import Keys
+from common.messages import FK_REPLY, FK_REQUEST, IK_REPLY, IK_REQUEST
 from common.model import ModelError, load_model
 from common.runtime import service_parser, setup_logging, stop_event
-from common.session import close_quietly, open_session, query_payload, reply_error
-from services.kinematics.handlers import KinematicsHandlers, Reply
+from common.session import close_quietly, open_session
+from common.wire import Rejections, on_query
+from services.kinematics.handlers import KinematicsHandlers
 
 SERVICE = "kinematics"
 
 
-def _serve(key: str, handler: Callable[[bytes | None], Reply],
-           log: logging.Logger) -> Callable[[zenoh.Query], None]:
-    """A queryable callback around a pure handler.
-
-    The handler runs on the zenoh thread: it is pure arithmetic of some tens of µs,
-    so handing it to a worker thread would only add latency. It replies on its own
-    concrete key (a query may use a wildcard, which is no valid reply key).
-    """
+def _description(payload: bytes, log: logging.Logger, keys: Keys
+                 ) -> Callable[[zenoh.Query], None]:
+    """The description takes no arguments: any payload is ignored, and the reply is the
+    payload packed once (and checked against its schema) at start, on the concrete key
+    (a query may use a wildcard, which is no valid reply key)."""
 
     def callback(query: zenoh.Query) -> None:
         try:
-            result = handler(query_payload(query))
-        except Exception as exc:  # noqa: BLE001 - a bug must not stop the service
-            log.exception("%s: handler failed", key)
-            reply_error(query, f"internal error: {type(exc).__name__}: {exc}")
-            return
-        if isinstance(result, str):
-            # Unreachable targets are an answer, not a fault of the caller's message.
-            level = logging.DEBUG if result.startswith("unreachable") else logging.WARNING
-            log.log(level, "%s: rejected request: %s", key, result)
-            reply_error(query, result)
-            return
-        try:
-            query.reply(key, result)
+            query.reply(keys.description, payload)
         except Exception as exc:  # noqa: BLE001 - the querier may be gone
-            log.debug("%s: reply failed: %s", key, exc)
+            log.debug("description reply failed: %s", exc)
 
     return callback
 
@@ -90,9 +77,15 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     declared: list[zenoh.Queryable[None] | zenoh.LivelinessToken] = []
     try:
-        for key, handler in ((keys.description, handlers.description),
-                             (keys.fk, handlers.fk), (keys.ik, handlers.ik)):
-            declared.append(session.declare_queryable(key, _serve(key, handler, log)))
+        rejections = Rejections(log)
+        declared += [
+            session.declare_queryable(keys.description,
+                                      _description(handlers.description_payload, log, keys)),
+            session.declare_queryable(keys.fk, on_query(FK_REQUEST, handlers.fk, FK_REPLY,
+                                                        rejections, key=keys.fk)),
+            session.declare_queryable(keys.ik, on_query(IK_REQUEST, handlers.ik, IK_REPLY,
+                                                        rejections, key=keys.ik)),
+        ]
         declared.append(session.liveliness().declare_token(keys.alive(SERVICE)))
         log.info("serving %s, %s, %s (model %s, geometry %s, calibration %s)",
                  keys.description, keys.fk, keys.ik, model.name, model.geometry_hash(),
