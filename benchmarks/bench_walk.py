@@ -1,6 +1,7 @@
 """Walking the simulated robot 1 m per gait and platform: speed, error, tilt, timing, CPU.
 
-Run: ``hexapod bench walk [--robot R ...] [--gait G ...] [--repeats N] [--goal M]``.
+Run: ``hexapod bench walk [--robot R ...] [--gait G ...] [--repeats N] [--goal M]
+[--code LABEL=DIR ...]``.
 
 For every platform, gait and repeat it starts the one-box system as
 ``hexapod up --robot R --listen EP --telemetry "" --stabiliser off`` does (the
@@ -16,17 +17,29 @@ again. Reported:
 * the final position error (truth, 0.5 s after idle) and max |roll| / |pitch| (truth)
   while walking;
 * the monitor's latency, ``state.latency_s`` (servo state received → state published,
-  inside the monitor; target p99 ≤ 2 ms), and the rate of ``state`` messages received
-  here while walking;
+  inside the monitor), and the rate of ``state`` messages received here while walking;
 * command jitter: the inter-arrival times of ``servo/cmd`` at a subscriber here
   (through the router, as the driver gets them), as |Δt − 1/rate| p50 / p99 at the
-  gait's 50 Hz; and the same from the gait's own send stamps (``t``);
+  gait's 50 Hz; and, from the gait's own clock (its ``--timing-log``,
+  services/gait/timing.py), the same of the moments each command went out, how late
+  each tick woke (after its absolute deadline), its work, the ticks whose work did not
+  fit the period, and the state → command latency: from the driver's ``t`` of the
+  newest servo state the gait had received when it sent a command (the measurement the
+  command is the answer to: one host, one monotonic clock) to the sending, and the same
+  from the newest monitor ``state``'s ``t``;
 * CPU (% of one core: Δ(utime + stime) / Δ wall over the walk) and peak RSS of every
   service process, found in ``/proc`` as children of this process whose command line
-  is ``… -m tools.cli <name>``.
+  is ``… -m tools.cli <name>``, and their sum with and without the simulator (the robot's
+  stand-in);
+* the load average at the end of every walk.
+
+``--code LABEL=DIR`` (repeatable) also walks the system of another checkout (``git
+archive COMMIT | tar -x -C DIR``), in turn with this one (``new``) within every repeat,
+so both see the same machine (a checkout whose gait has no ``--timing-log`` gets the
+subscriber's figures only).
 
 Prints Markdown tables of medians over the repeats. The machine's other load shows
-up in the numbers: compare runs on a quiet machine.
+up in the numbers: compare within one run.
 """
 
 from __future__ import annotations
@@ -48,12 +61,14 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+import tools.launcher as launcher  # noqa: E402
 from common.keys import Keys  # noqa: E402
 from common.messages import GAIT_GOAL, unpack  # noqa: E402
 from common.model import load_model  # noqa: E402
 from common.rotations import quat_to_rpy  # noqa: E402
 from common.session import close_quietly, open_session  # noqa: E402
 from services.gait.planners import default_params, gait_schedule  # noqa: E402
+from services.gait.timing import read_log  # noqa: E402
 from tests.procs import free_port  # noqa: E402
 from tools.launcher import System, system_specs  # noqa: E402
 
@@ -61,6 +76,8 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 GAIT_HZ = 50.0  # the gait service's default --rate
 ROBOTS = ("phantomx", "phantomx_long")
 GAITS = ("tripod", "ripple", "wave")
+NEW = "new"
+ROBOT_STAND_IN = "sim"  # not part of the control system: the robot itself
 
 
 # --- /proc ----------------------------------------------------------------------------
@@ -165,9 +182,22 @@ class Walk:
     cmd_hz: float
     jitter_p50: float  # s, |Δt − period| at the subscriber
     jitter_p99: float
-    send_jitter_p99: float  # s, from the gait's own stamps
     cpu: dict[str, float]  # % of one core
     rss: dict[str, float]  # MiB, peak
+    load: str = ""  # load average at the end of the walk
+    # From the gait's --timing-log (NaN without one), s:
+    send_jitter_p50: float = math.nan  # |Δ(sent) − period|
+    send_jitter_p99: float = math.nan
+    late_p50: float = math.nan  # woke − deadline
+    late_p99: float = math.nan
+    work_p99: float = math.nan
+    work_max: float = math.nan
+    overruns: int = 0
+    ticks: int = 0
+    servo_to_cmd_p50: float = math.nan  # sent − the newest servo state's t
+    servo_to_cmd_p99: float = math.nan
+    state_to_cmd_p50: float = math.nan  # sent − the newest monitor state's t
+    state_to_cmd_p99: float = math.nan
 
 
 def pct(xs: np.ndarray, q: float) -> float:
@@ -179,17 +209,27 @@ def nominal_speed(robot: str, gait: str) -> float:
     return p.stride / (gait_schedule(gait).duty_factor * p.cycle_time)
 
 
-def walk_once(robot: str, gait: str, goal: float, timeout: float) -> Walk:
+def has_timing_log(code: Path) -> bool:
+    return "--timing-log" in (code / "services" / "gait" / "main.py").read_text()
+
+
+def walk_once(robot: str, gait: str, goal: float, timeout: float, code: Path = REPO) -> Walk:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(robot)
     with tempfile.TemporaryDirectory(prefix="bench-walk-") as tmp:
         os.environ["HEXAPOD_RUN_DIR"] = tmp
+        timing_log = Path(tmp) / "gait-timing.csv" if has_timing_log(code) else None
         specs = system_specs(robot, "flat", endpoint, 0.0, stabiliser="off", telemetry=None)
         for s in specs:
             if s.name == "gait":
-                s.args = [*s.args, "--gait", gait]  # (the list is shared by specs)
+                # (a new list: the specs share their common one)
+                s.args = [*s.args, "--gait", gait,
+                          *(["--timing-log", str(timing_log)] if timing_log else [])]
         system = System(specs, quiet=True)
         session = None
+        # The services run from ``code`` (cwd first on their sys.path: its packages win
+        # over the editable install).
+        launcher.REPO, repo = code, launcher.REPO
         try:
             system.start()
             pids = service_children(os.getpid())
@@ -236,10 +276,37 @@ def walk_once(robot: str, gait: str, goal: float, timeout: float) -> Walk:
             for s in subs:
                 s.undeclare()
         finally:
+            launcher.REPO = repo
             if session is not None:
                 close_quietly(session)
             system.stop()
-    return summarise(rec, t0, t1, goal, cpu, rss)
+        ticks = read_log(timing_log) if timing_log and timing_log.exists() else None
+    w = summarise(rec, t0, t1, goal, cpu, rss)
+    if ticks is not None:
+        add_timing(w, ticks, t0, t1)
+    return w
+
+
+def add_timing(w: Walk, ticks: list, t0: float, t1: float) -> None:
+    """The gait's own figures over the walk (its ticks between t0 and t1)."""
+    walk = [t for t in ticks if t0 <= t.woke <= t1]
+    sent = np.array([t.sent for t in walk if math.isfinite(t.sent)])
+    period = 1.0 / GAIT_HZ
+    jitter = np.abs(np.diff(sent) - period)
+    late = np.array([t.late for t in walk])
+    work = np.array([t.work for t in walk])
+    servo = np.array([t.sent - t.servo_t for t in walk
+                      if math.isfinite(t.sent) and math.isfinite(t.servo_t)])
+    state = np.array([t.sent - t.state_t for t in walk
+                      if math.isfinite(t.sent) and math.isfinite(t.state_t)])
+    w.send_jitter_p50, w.send_jitter_p99 = pct(jitter, 50), pct(jitter, 99)
+    w.late_p50, w.late_p99 = pct(late, 50), pct(late, 99)
+    w.work_p99 = pct(work, 99)
+    w.work_max = float(work.max()) if work.size else math.nan
+    w.overruns = int((work > period).sum())
+    w.ticks = len(walk)
+    w.servo_to_cmd_p50, w.servo_to_cmd_p99 = pct(servo, 50), pct(servo, 99)
+    w.state_to_cmd_p50, w.state_to_cmd_p99 = pct(state, 50), pct(state, 99)
 
 
 def summarise(rec: Recorder, t0: float, t1: float, goal: float,
@@ -267,14 +334,13 @@ def summarise(rec: Recorder, t0: float, t1: float, goal: float,
     cmds = [(a, s) for a, s in rec.cmds if t0 <= a <= t1]
     period = 1.0 / GAIT_HZ
     arr = np.diff([a for a, _ in cmds])
-    sent = np.diff([s for _, s in cmds])
     return Walk(
         speed=speed, mid_speed=mid_speed, duration=duration, error=error,
         max_roll=float(np.abs(rpy[:, 0]).max()), max_pitch=float(np.abs(rpy[:, 1]).max()),
         latency_p50=pct(lat, 50), latency_p99=pct(lat, 99), state_hz=n_states / duration,
         cmd_hz=len(cmds) / duration,
         jitter_p50=pct(np.abs(arr - period), 50), jitter_p99=pct(np.abs(arr - period), 99),
-        send_jitter_p99=pct(np.abs(sent - period), 99), cpu=cpu, rss=rss,
+        cpu=cpu, rss=rss, load=" ".join(Path("/proc/loadavg").read_text().split()[:3]),
     )
 
 
@@ -293,62 +359,98 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--goal", type=float, default=1.0, help="m straight ahead")
     p.add_argument("--timeout", type=float, default=120.0, help="s per walk")
+    p.add_argument("--code", action="append", default=[], metavar="LABEL=DIR",
+                   help="also walk the system of the checkout DIR, in turn with this one")
     args = p.parse_args(argv)
     if args.repeats < 1 or not 0 < args.goal <= 5:
         p.error("--repeats must be ≥ 1 and --goal within (0, 5] m")
+    codes = {NEW: REPO}
+    for spec in args.code:
+        label, sep, path = spec.partition("=")
+        if not sep or not label or label == NEW or not (Path(path) / "tools" / "cli.py").exists():
+            p.error(f"--code {spec!r}: expected LABEL=DIR, DIR a checkout, LABEL not {NEW!r}")
+        codes[label] = Path(path).resolve()
     robots, gaits = args.robot or list(ROBOTS), args.gait or list(GAITS)
-    results: dict[tuple[str, str], list[Walk]] = {}
+    results: dict[tuple[str, str, str], list[Walk]] = {}
     load0 = " ".join(Path("/proc/loadavg").read_text().split()[:3])
     for robot in robots:
         for gait in gaits:
-            runs = []
             for _ in range(args.repeats):
-                w = walk_once(robot, gait, args.goal, args.timeout)
-                print(f"  {robot} {gait}: {w.speed:.3f} m/s over {w.duration:.1f} s, "
-                      f"error {w.error * 100:.1f} cm, latency p99 "
-                      f"{w.latency_p99 * 1e3:.2f} ms, jitter p99 {w.jitter_p99 * 1e3:.2f} ms",
-                      file=sys.stderr, flush=True)
-                runs.append(w)
-            results[(robot, gait)] = runs
+                for label, code in codes.items():
+                    w = walk_once(robot, gait, args.goal, args.timeout, code)
+                    print(f"  {label} {robot} {gait}: {w.speed:.3f} m/s over {w.duration:.1f} s, "
+                          f"error {w.error * 100:.1f} cm, latency p99 "
+                          f"{w.latency_p99 * 1e3:.2f} ms, jitter p99 {w.jitter_p99 * 1e3:.2f} "
+                          f"ms (sent {w.send_jitter_p99 * 1e3:.2f} ms), CPU "
+                          f"{sum(w.cpu.values()):.0f} %, load {w.load}",
+                          file=sys.stderr, flush=True)
+                    results.setdefault((label, robot, gait), []).append(w)
     load1 = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    print_tables(args, results, load0, load1)
+    return 0
 
+
+def ms(values: list[float]) -> str:
+    return f"{med(values) * 1e3:.2f}"
+
+
+def print_tables(args: argparse.Namespace, results: dict[tuple[str, str, str], list[Walk]],
+                 load0: str, load1: str) -> None:
     print(f"\nWalking {args.goal:g} m on the simulated robots (flat scene, stabiliser off), "
           f"median of {args.repeats}; {os.cpu_count()} CPUs, load average {load0} → {load1}\n")
-    print("| platform | gait | speed | middle half | nominal | walk time | final error "
+    print("| code | platform | gait | speed | middle half | nominal | walk time | final error "
           "| max abs roll | max abs pitch |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for (robot, gait), rs in results.items():
-        print(f"| {robot} | {gait} | {med([r.speed for r in rs]):.3f} m/s "
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for (label, robot, gait), rs in results.items():
+        print(f"| {label} | {robot} | {gait} | {med([r.speed for r in rs]):.3f} m/s "
               f"| {med([r.mid_speed for r in rs]):.3f} m/s "
               f"| {nominal_speed(robot, gait):.3f} m/s | {med([r.duration for r in rs]):.1f} s "
               f"| {med([r.error for r in rs]) * 100:.1f} cm "
               f"| {med([r.max_roll for r in rs]):.2f}° | {med([r.max_pitch for r in rs]):.2f}° |")
 
-    print("\n| platform | gait | monitor latency p50 / p99 | state rate "
-          "| servo/cmd rate | cmd jitter p50 / p99 (subscriber) | p99 (gait's stamps) |")
-    print("|---|---|---|---|---|---|---|")
-    for (robot, gait), rs in results.items():
-        print(f"| {robot} | {gait} "
-              f"| {med([r.latency_p50 for r in rs]) * 1e3:.3f} / "
-              f"{med([r.latency_p99 for r in rs]) * 1e3:.3f} ms "
+    print("\n| code | platform | gait | monitor latency p50 / p99 | state rate "
+          "| servo/cmd rate | cmd jitter p50 / p99 (subscriber) | p50 / p99 (gait's send times) "
+          "| tick woke late p50 / p99 | tick work p99 / max | overruns | loads |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (label, robot, gait), rs in results.items():
+        print(f"| {label} | {robot} | {gait} "
+              f"| {ms([r.latency_p50 for r in rs])} / {ms([r.latency_p99 for r in rs])} ms "
               f"| {med([r.state_hz for r in rs]):.1f} /s | {med([r.cmd_hz for r in rs]):.1f} /s "
-              f"| {med([r.jitter_p50 for r in rs]) * 1e3:.2f} / "
-              f"{med([r.jitter_p99 for r in rs]) * 1e3:.2f} ms "
-              f"| {med([r.send_jitter_p99 for r in rs]) * 1e3:.2f} ms |")
+              f"| {ms([r.jitter_p50 for r in rs])} / {ms([r.jitter_p99 for r in rs])} ms "
+              f"| {ms([r.send_jitter_p50 for r in rs])} / {ms([r.send_jitter_p99 for r in rs])} ms "
+              f"| {ms([r.late_p50 for r in rs])} / {ms([r.late_p99 for r in rs])} ms "
+              f"| {ms([r.work_p99 for r in rs])} / {ms([r.work_max for r in rs])} ms "
+              f"| {sum(r.overruns for r in rs)} of {sum(r.ticks for r in rs)} "
+              f"| {', '.join(r.load.split()[0] for r in rs)} |")
+
+    print("\nState → command latency (the gait's send time − the t of the newest state it had)\n")
+    print("| code | platform | gait | servo state → command p50 / p99 "
+          "| monitor state → command p50 / p99 |")
+    print("|---|---|---|---|---|")
+    for (label, robot, gait), rs in results.items():
+        servo = f"{ms([r.servo_to_cmd_p50 for r in rs])} / {ms([r.servo_to_cmd_p99 for r in rs])}"
+        state = f"{ms([r.state_to_cmd_p50 for r in rs])} / {ms([r.state_to_cmd_p99 for r in rs])}"
+        print(f"| {label} | {robot} | {gait} | {servo} ms | {state} ms |")
 
     services = sorted({n for rs in results.values() for r in rs for n in r.cpu})
     combos = list(results)
     print("\nCPU (% of one core) / peak RSS (MiB) per service process while walking\n")
-    print("| service | " + " | ".join(f"{r} {g}" for r, g in combos) + " |")
+    print("| service | " + " | ".join(f"{c} {r} {g}" for c, r, g in combos) + " |")
     print("|---|" + "---|" * len(combos))
     for name in services:
         cells = []
         for c in combos:
             rs = results[c]
-            cells.append(f"{med([r.cpu.get(name, math.nan) for r in rs]):.0f} % / "
+            cells.append(f"{med([r.cpu.get(name, math.nan) for r in rs]):.1f} % / "
                          f"{med([r.rss.get(name, math.nan) for r in rs]):.0f}")
         print(f"| {name} | " + " | ".join(cells) + " |")
-    return 0
+    for title, skip in (("whole system", ()), ("without the sim", (ROBOT_STAND_IN,))):
+        cells = []
+        for c in combos:
+            cpu = med([sum(v for n, v in r.cpu.items() if n not in skip) for r in results[c]])
+            rss = med([sum(v for n, v in r.rss.items() if n not in skip) for r in results[c]])
+            cells.append(f"{cpu:.1f} % / {rss:.0f}")
+        print(f"| **{title}** | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

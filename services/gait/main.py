@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import threading
 import time
 from dataclasses import replace
@@ -39,6 +40,7 @@ from services.gait.schedule import GAITS
 from services.gait.timing import LoopTiming, Tick
 
 OWNER_TIMEOUT_S = 0.5
+SWITCH_INTERVAL_S = 0.0005
 TIMING_LOG_TICKS = 200_000  # ≈ 67 min at 50 Hz: the ticks --timing-log keeps (the newest)
 
 
@@ -62,6 +64,10 @@ def main(argv: list[str]) -> int:
     if not (1.0 <= args.rate <= 200.0):
         p.error("--rate must be within 1..200 Hz")
     stop = stop_event()
+    # A thread that wants the GIL waits this long before the holder must let go: Python's
+    # default 5 ms is a quarter of the period, so a tick woken while a callback decodes
+    # could go out that late.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     model = load_model(args.robot)
     keys = Keys(model.name)
     overrides = {k: v for k, v in (("stride", args.stride), ("step_height", args.step_height),
@@ -210,8 +216,6 @@ def main(argv: list[str]) -> int:
         sent = math.nan
         with lock:  # a pause taken after this tick sends nothing more
             joints = engine.tick(now)
-            status = engine.status(now)
-            lines = engine.take_notes()
             if joints is not None:
                 seq += 1
                 # t: the tick this goal belongs to (the driver's slew limit measures with
@@ -219,6 +223,8 @@ def main(argv: list[str]) -> int:
                 cmd_pub.put(msg.SERVO_CMD.encode(position=[float(v) for v in joints],
                                                  t=next_t, seq=seq, source=SELF))
                 sent = time.monotonic()
+            status = engine.status(now)  # after the command: it is what waits on us
+            lines = engine.take_notes()
             measured = (newest[0], newest[1])
         status_pub.put(msg.GAIT_STATUS.encode(**status))
         for line in lines:
