@@ -77,7 +77,7 @@ from common.stability.constraints import (
     violation_names,
 )
 from common.stability.polygon import ray_polygon, ray_triangle
-from common.stability.support import GROUND_TOL, tips_on_ground
+from common.stability.support import GROUND_TOL, STANCE_MEMORY_S, tips_on_ground
 
 __all__ = [
     "BIT_BODY_HEIGHT",
@@ -91,6 +91,7 @@ __all__ = [
     "DEFAULT_PLANARITY_TOL",
     "GROUND_TOL",
     "STABLE",
+    "STANCE_MEMORY_S",
     "UNSTABLE",
     "BatchClassification",
     "Classification",

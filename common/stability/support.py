@@ -11,6 +11,10 @@ from common.stability.numbers import FLOATS
 from common.stability.plane import support_plane
 
 GROUND_TOL = 0.010  # m: a tip this far above the plane of the other support tips is up
+# A servo state shows the robot some tens of ms after the commands (driver loop, bus
+# poll, zenoh; more on a loaded machine): a leg commanded into swing this recently may
+# still be on the ground in it. Its tip's height decides (tips_on_ground).
+STANCE_MEMORY_S = 0.15
 
 
 def tips_on_ground(tips: np.ndarray, candidates: np.ndarray | Sequence[bool],

@@ -23,14 +23,12 @@ import numpy as np
 from common import stability
 
 SERVO_STALE_S = 0.2  # without a servo state this recent the dead reckoning stands alone
-# A servo state shows the robot some tens of ms after the commands (driver loop, bus
-# poll, zenoh; more on a loaded machine): a leg the gait had in stance within this window
-# may still be on the ground. Which of them really are is decided by the tips' heights.
-STANCE_WINDOW_S = 0.15
 # Below this commanded speed (start, stop, settling on the goal) the measured motion is
 # mostly servo quantisation noise: dead reckoning is used.
 MIN_SPEED = 0.03  # m/s
-# Tighter than the monitor's: a foot 5 mm up is already moving with the swing.
+# Tighter than the monitor's support test (stability.GROUND_TOL, 10 mm: is the foot
+# bearing?): odometry needs feet that do not move, and a foot 5 mm up is already moving
+# with the swing.
 GROUND_TOL = 0.005
 RATIO_WINDOW = 200  # servo states (about two gait cycles at the bus's rate)
 MIN_RATIO_SAMPLES = 20
@@ -91,11 +89,12 @@ class LegOdometry:
         self.stance_history: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
 
     def recent_stance(self, now: float) -> np.ndarray:
-        """Legs the gait had in stance at any time within the last STANCE_WINDOW_S."""
+        """Legs the gait had in stance at any time within the last
+        ``stability.STANCE_MEMORY_S`` (the command → servo state delay)."""
         mask = np.zeros(6, dtype=bool)
         for t_cmd, stance in reversed(self.stance_history):
             mask |= stance
-            if t_cmd < now - STANCE_WINDOW_S:
+            if t_cmd < now - stability.STANCE_MEMORY_S:
                 break
         return mask if self.stance_history else np.ones(6, dtype=bool)
 

@@ -53,9 +53,6 @@ GAIT_STALE_S = 0.5
 # A femur servo carrying less than this fraction of its stall torque is not holding
 # the body up: the leg is in the air (swing) or has lost its footing.
 SUPPORT_LOAD = 0.04
-# A servo state shows the robot some tens of ms after the gait commanded it (driver,
-# bus, zenoh): a leg the gait lifted this recently may still be on the ground.
-STANCE_MEMORY_S = 0.15
 # A servo that has not answered for this long (≈ 3 polls at the thesis's 35 Hz) makes
 # the state unknown; until then its last position stands in.
 SERVO_MISSING_S = 0.1
@@ -124,7 +121,8 @@ class StateMonitor:
         femur_load = np.abs(np.asarray(load, dtype=float)[1::3])
         st = self.inputs.stance
         if st is not None and now - self.inputs.stance_time <= GAIT_STALE_S:
-            cand = (now - self.inputs.last_down <= STANCE_MEMORY_S) | np.asarray(st, dtype=bool)
+            recent = now - self.inputs.last_down <= stability.STANCE_MEMORY_S
+            cand = recent | np.asarray(st, dtype=bool)
         else:
             cand = femur_load >= SUPPORT_LOAD
             if cand.sum() < 3:
