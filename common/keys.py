@@ -28,8 +28,17 @@ SUFFIXES = {
 }
 
 
+def is_name(text: str) -> bool:
+    """Whether ``text`` can be a robot's or a service's name in a key."""
+    return bool(_NAME.match(text))
+
+
 class Keys:
-    """The key expressions of one robot: ``Keys("phantomx").servo_state``."""
+    """The key expressions of one robot: ``Keys("phantomx").servo_state``.
+
+    ``robot`` is the robot's instance name (``--robot``), not its model's: several robots
+    of one model (``--robot alpha --model phantomx``) share a router under their own keys.
+    """
 
     def __init__(self, robot: str) -> None:
         if not _NAME.match(robot):

@@ -13,15 +13,47 @@ import signal
 import threading
 import time
 
+from common.keys import is_name
+
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+def _model_names() -> str:
+    """The models in common/robots/ (listed without importing common.model)."""
+    here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "robots")
+    try:
+        names = sorted(f[:-5] for f in os.listdir(here) if f.endswith(".toml"))
+    except OSError:
+        names = []
+    return ", ".join(names) or "none found"
+
+
+class _ServiceParser(argparse.ArgumentParser):
+    """Checks ``--robot`` / ``--model`` together once parsed (a bad name is a usage error,
+    not a crash at the first key)."""
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[no-untyped-def, override]
+        ns, rest = super().parse_known_args(args, namespace)
+        if isinstance(getattr(ns, "robot", None), str) and hasattr(ns, "model"):
+            try:
+                instance_name(ns, "")
+            except ValueError as exc:
+                self.error(str(exc))
+        return ns, rest
 
 
 def service_parser(
     prog: str, description: str, robot_default: str = "phantomx"
 ) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"hexapod {prog}", description=description)
+    p = _ServiceParser(prog=f"hexapod {prog}", description=description)
     p.add_argument("--robot", default=os.environ.get("HEXAPOD_ROBOT", robot_default),
-                   help="robot model name (common/robots/NAME.toml) or a path to a model file")
+                   metavar="NAME",
+                   help="this robot's name in the keys (hexapod/NAME/...), and its model "
+                   "unless --model is given (default %(default)s)")
+    p.add_argument("--model", default=os.environ.get("HEXAPOD_MODEL") or None, metavar="M",
+                   help=f"the robot model: a name ({_model_names()}) or a model file's path "
+                   "(default: --robot). Several robots of one model share a router under "
+                   "their own names: --robot alpha --model phantomx")
     p.add_argument("--connect", default=None, action="append",
                    help=f"zenoh router endpoint (default {DEFAULT_CONNECT}); repeatable")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
@@ -29,6 +61,28 @@ def service_parser(
     p.add_argument("--log-level", default=os.environ.get("HEXAPOD_LOG", "INFO"),
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
+
+
+def model_arg(args: argparse.Namespace) -> str:
+    """The model a service loads (``load_model``): ``--model``, else ``--robot``."""
+    return args.model or args.robot
+
+
+def instance_name(args: argparse.Namespace, model_name: str) -> str:
+    """The robot's name in the keys: ``--robot``, or the model's own name when ``--robot``
+    is a model file's path (no ``--model``). ValueError for a name that cannot be a key."""
+    robot = args.robot
+    if args.model is None and _looks_like_path(robot):
+        return model_name
+    if not is_name(robot):
+        raise ValueError(f"--robot {robot!r}: a robot's name has only letters, digits, '_' "
+                         "and '-'" + ("" if args.model is None else
+                                      " (with --model, --robot is a name, not a file)"))
+    return robot
+
+
+def _looks_like_path(text: str) -> bool:
+    return os.sep in text or "/" in text or text.endswith(".toml")
 
 
 def setup_logging(level: str, name: str) -> logging.Logger:

@@ -14,6 +14,10 @@ SIGTERM when the launcher dies (``common.runtime.die_with_parent``), so even a
 
 The one-box router has no access control, so it listens on loopback only; a router
 the network can reach is ``hexapod deploy up --host laptop`` (ACL, passwords, mTLS).
+
+Several robots share one router under their own names (``--robot`` is the name in the
+keys, ``--model`` the model): ``hexapod up --robot alpha --model phantomx`` starts the
+router, ``hexapod up --robot beta --model phantomx --connect tcp/127.0.0.1:7447`` joins it.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.keys import is_name
 from common.messages import SCENES
 from common.runtime import DEFAULT_CONNECT, PARENT_PID_ENV, setup_logging
 
@@ -145,14 +150,18 @@ def sim_physics_args(values: dict[str, float | int | None]) -> list[str]:
 
 def system_specs(robot: str, scene: str, endpoint: str, slope_deg: float,
                  stabiliser: str = "on", telemetry: list[str] | None = None,
-                 sim_args: list[str] | None = None) -> list[ServiceSpec]:
+                 sim_args: list[str] | None = None, model: str | None = None,
+                 router: bool = True) -> list[ServiceSpec]:
     """The one-box system's services in start order; ``sim_args`` go to ``hexapod sim``
-    (e.g. :func:`sim_physics_args`)."""
+    (e.g. :func:`sim_physics_args`). ``robot`` is the instance name in the keys, ``model``
+    its model (None: ``robot``); ``router=False`` joins the router at ``endpoint`` that
+    another system started (several robots on one router)."""
     rd = run_dir()
     servo_port, imu_port = str(rd / f"{robot}-servo"), str(rd / f"{robot}-imu")
-    common = ["--robot", robot, "--connect", endpoint]
+    common = ["--robot", robot, *(["--model", model] if model else []), "--connect", endpoint]
     specs = [
-        ServiceSpec("router", ["--listen", endpoint], "router ready", "services.router.main"),
+        *([ServiceSpec("router", ["--listen", endpoint], "router ready",
+                       "services.router.main")] if router else []),
         ServiceSpec("sim", [*common, "--scene", scene, "--slope-deg", str(slope_deg),
                             "--servo-port", servo_port, "--imu-port", imu_port,
                             *(sim_args or [])],
@@ -301,11 +310,19 @@ def select(specs: list[ServiceSpec], only: str) -> list[ServiceSpec]:
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="hexapod up", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--robot", default="phantomx")
+    p.add_argument("--robot", default="phantomx", metavar="NAME",
+                   help="the robot's name in the keys (hexapod/NAME/...), and its model "
+                   "unless --model (default %(default)s)")
+    p.add_argument("--model", default=None, metavar="M",
+                   help="the robot model (common/robots/M.toml or a file; default: --robot)")
     p.add_argument("--scene", default="flat", choices=list(SCENES))
     p.add_argument("--slope-deg", type=float, default=0.0)
-    p.add_argument("--listen", default=DEFAULT_CONNECT,
-                   help="router endpoint: loopback only (default %(default)s)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--listen", default=DEFAULT_CONNECT,
+                       help="router endpoint: loopback only (default %(default)s)")
+    where.add_argument("--connect", default=None, metavar="EP",
+                       help="start no router: join the one at EP (another `hexapod up`'s), "
+                       "for a second robot under its own --robot name")
     p.add_argument("--stabiliser", choices=["on", "off"], default="on")
     tel = p.add_argument_group("telemetry (rerun)")
     tel.add_argument("--record", default="var/recordings/{robot}.rrd", metavar="FILE",
@@ -334,11 +351,17 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     telemetry = None if args.no_telemetry else telemetry_args(
         args.record.format(robot=args.robot), live=args.live, viewer=args.viewer)
+    endpoint = args.connect or args.listen
     try:
-        check_listen(args.listen)
+        if not is_name(args.robot):
+            raise ValueError(f"--robot {args.robot!r}: a robot's name has only letters, "
+                             "digits, '_' and '-' (a model file goes in --model)")
+        if args.connect is None:
+            check_listen(args.listen)
         sim_args = sim_physics_args({k: getattr(args, k) for k in SIM_PHYSICS_FLAGS})
-        specs = system_specs(args.robot, args.scene, args.listen, args.slope_deg,
-                             args.stabiliser, telemetry, sim_args=sim_args)
+        specs = system_specs(args.robot, args.scene, endpoint, args.slope_deg,
+                             args.stabiliser, telemetry, sim_args=sim_args, model=args.model,
+                             router=args.connect is None)
         if args.only is not None:
             specs = select(specs, args.only)
     except ValueError as exc:
@@ -352,7 +375,7 @@ def main(argv: list[str]) -> int:
         if args.demo:
             from tools import demo
 
-            return demo.run(args.robot, args.listen, stop=system.stop_event)
+            return demo.run(args.robot, endpoint, stop=system.stop_event)
         while not system.stop_event.wait(1.0):
             dead = system.check_alive()
             if dead:

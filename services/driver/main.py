@@ -59,7 +59,14 @@ from common.messages import (
     MessageError,
 )
 from common.model import ModelError, RobotModel, load_model
-from common.runtime import RateLimitedLog, service_parser, setup_logging, stop_event
+from common.runtime import (
+    RateLimitedLog,
+    instance_name,
+    model_arg,
+    service_parser,
+    setup_logging,
+    stop_event,
+)
 from common.session import close_quietly, open_session
 from common.wire import Rejections, answer, on_message, on_query
 from services.driver.dynamixel_bus import (
@@ -570,12 +577,12 @@ def main(argv: list[str]) -> int:
     setup_logging(args.log_level, "driver")
     stop = stop_event()
     try:
-        model = load_model(args.robot)
+        model = load_model(model_arg(args))
     except ModelError as exc:
         log.error("%s", exc)
         return 2
     try:
-        cal = calibration.resolve(args.calibration, model.name, model)
+        cal = calibration.resolve(args.calibration, instance_name(args, model.name), model)
     except calibration.CalibrationError as exc:
         log.error("%s", exc)
         return 2
@@ -583,7 +590,7 @@ def main(argv: list[str]) -> int:
     model = calibration.apply(model, cal)
     if cal is not None:
         log.info("calibration %s (hash %s)", cal.source, cal.hash)
-    keys = Keys(model.name)
+    keys = Keys(instance_name(args, model.name))
 
     def open_bus() -> DynamixelBus:
         return DynamixelBus(args.servo_port, args.baud, args.bus_timeout, args.bus_retries)

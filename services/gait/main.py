@@ -28,7 +28,14 @@ import zenoh
 from common import messages as msg
 from common.keys import Keys, service_of_alive_key
 from common.model import load_model
-from common.runtime import RateLimitedLog, service_parser, setup_logging, stop_event
+from common.runtime import (
+    RateLimitedLog,
+    instance_name,
+    model_arg,
+    service_parser,
+    setup_logging,
+    stop_event,
+)
 from common.session import close_quietly, open_session, reply_error
 from common.wire import Rejections, answer, on_message
 from services.gait.body_planner import BodyTrajectoryPlanner
@@ -68,8 +75,8 @@ def main(argv: list[str]) -> int:
     # default 5 ms is a quarter of the period, so a tick woken while a callback decodes
     # could go out that late.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    model = load_model(args.robot)
-    keys = Keys(model.name)
+    model = load_model(model_arg(args))
+    keys = Keys(instance_name(args, model.name))
     overrides = {k: v for k, v in (("stride", args.stride), ("step_height", args.step_height),
                                    ("cycle_time", args.cycle_time)) if v is not None}
     try:

@@ -24,7 +24,7 @@ from common import calibration
 from common.keys import Keys
 from common.messages import FK_REPLY, FK_REQUEST, IK_REPLY, IK_REQUEST
 from common.model import ModelError, load_model
-from common.runtime import service_parser, setup_logging, stop_event
+from common.runtime import instance_name, model_arg, service_parser, setup_logging, stop_event
 from common.session import close_quietly, open_session
 from common.wire import Rejections, on_query
 from services.kinematics.handlers import KinematicsHandlers
@@ -55,19 +55,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     log = setup_logging(args.log_level, SERVICE)
     try:
-        model = load_model(args.robot)
+        model = load_model(model_arg(args))
     except ModelError as exc:
         print(f"hexapod {SERVICE}: {exc}", file=sys.stderr)
         return 2
     try:
         # Joint angles are what FK/IK take: the offsets do not change them, but the
         # description says which calibration the robot's angles were measured with.
-        cal = calibration.resolve(args.calibration, model.name, model)
+        cal = calibration.resolve(args.calibration, instance_name(args, model.name), model)
     except calibration.CalibrationError as exc:
         print(f"hexapod {SERVICE}: {exc}", file=sys.stderr)
         return 2
     handlers = KinematicsHandlers(model, cal.hash if cal is not None else "")
-    keys = Keys(model.name)
+    keys = Keys(instance_name(args, model.name))
     stop = stop_event()
 
     try:

@@ -66,7 +66,7 @@ from common.keys import Keys
 from common.messages import SIM_CONTROL, SIM_CONTROL_REPLY, SIM_TRUTH, MessageError
 from common.model import MAX_FRICTION, ModelError, RobotModel, load_model
 from common.protocol import ax18a
-from common.runtime import service_parser, setup_logging, stop_event
+from common.runtime import instance_name, model_arg, service_parser, setup_logging, stop_event
 from common.session import close_quietly, open_session, reply_error
 from common.wire import Rejections, answer
 from services.sim import mjcf
@@ -372,11 +372,11 @@ def main(argv: list[str]) -> int:
     stop = stop_event()
 
     try:
-        model = load_model(args.robot)
+        model = load_model(model_arg(args))
     except ModelError as exc:
         log.error("%s", exc)
         return 2
-    keys = Keys(model.name)
+    keys = Keys(instance_name(args, model.name))
     slope = args.slope_deg if args.scene == "slope" else 0.0
     overrides = Overrides(overload_time=args.overload_time,
                           compliance_slope=args.compliance_slope,

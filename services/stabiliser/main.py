@@ -30,7 +30,14 @@ import zenoh
 from common import messages as msg
 from common.keys import Keys, service_of_alive_key
 from common.model import load_model
-from common.runtime import RateLimitedLog, service_parser, setup_logging, stop_event
+from common.runtime import (
+    RateLimitedLog,
+    instance_name,
+    model_arg,
+    service_parser,
+    setup_logging,
+    stop_event,
+)
 from common.session import close_quietly, open_session
 from common.wire import Rejections, on_message
 from services.stabiliser import policy as pol
@@ -165,8 +172,8 @@ def main(argv: list[str]) -> int:
                    "the root (no feet-fixed recovery, no re-stepping)")
     args = p.parse_args(argv)
     log = setup_logging(args.log_level, "stabiliser")
-    model = load_model(args.robot)
-    keys = Keys(model.name)
+    model = load_model(model_arg(args))
+    keys = Keys(instance_name(args, model.name))
     recoveries = None
     if not args.off:
         try:

@@ -31,7 +31,7 @@ import rerun as rr
 
 from common.keys import Keys
 from common.model import load_model
-from common.runtime import service_parser, setup_logging, stop_event
+from common.runtime import instance_name, model_arg, service_parser, setup_logging, stop_event
 from common.session import close_quietly, open_session
 from common.wire import Rejections, on_message
 from services.telemetry.layout import blueprint
@@ -107,8 +107,8 @@ def main(argv: list[str]) -> int:
         return 2
     log = setup_logging(args.log_level, "telemetry")
     stop = stop_event()
-    model = load_model(args.robot)
-    keys = Keys(model.name)
+    model = load_model(model_arg(args))
+    keys = Keys(instance_name(args, model.name))
     tel = Telemetry(model, scene_hz=args.scene_hz, plot_hz=args.plot_hz)
 
     out, where = sinks(args, keys.robot, log)
