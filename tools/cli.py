@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "telemetry": ("services.telemetry.main", "rerun telemetry (laptop only)"),
     "up": ("tools.launcher", "one-box: router + sim + every service"),
     "walk": ("tools.walk", "send a walking goal and report progress"),
+    "teleop": ("tools.teleop", "drive the robot from the keyboard (velocity and body pose)"),
     "bench": ("tools.bench", "run a benchmark from benchmarks/"),
     "deploy": ("tools.deploy", "per-host bring-up (pandaboard / laptop / onebox)"),
     "experiment": ("experiments.main",
