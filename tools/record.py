@@ -40,7 +40,7 @@ from typing import IO, Any
 import zenoh
 
 from common import messages as msg
-from common.keys import PREFIX
+from common.keys import PREFIX, is_name
 from common.runtime import DEFAULT_CONNECT, setup_logging, stop_event
 
 log = logging.getLogger("record")
@@ -278,8 +278,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hexapod record", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE", help="the MCAP file to write (.mcap)")
-    p.add_argument("--key", default=f"{PREFIX}/**", metavar="EXPR",
-                   help=f"key expression to record (default {PREFIX}/**)")
+    p.add_argument("--key", default=None, metavar="EXPR",
+                   help=f"key expression to record (default {PREFIX}/**: every robot)")
+    p.add_argument("--robot", default=None, metavar="NAME",
+                   help=f"record only this robot's keys ({PREFIX}/NAME/**)")
     p.add_argument("--json", action="store_true",
                    help="messages as JSON (Foxglove / Lichtblick decode these; msgpack not)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
@@ -290,6 +292,14 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.log_level, "record")
     if args.duration is not None and not args.duration > 0:
         p.error("--duration: expected a positive number of seconds")
+    if args.robot is not None:
+        if args.key is not None:
+            p.error("--robot and --key: give one of them")
+        if not is_name(args.robot):
+            p.error(f"--robot {args.robot!r}: only letters, digits, '_' and '-'")
+        args.key = f"{PREFIX}/{args.robot}/**"
+    elif args.key is None:
+        args.key = f"{PREFIX}/**"
     path = Path(args.file)
     if path.exists() and not args.force:
         print(f"hexapod record: {path} exists (--force overwrites it)", file=sys.stderr)
