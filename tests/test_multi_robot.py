@@ -22,11 +22,12 @@ import pytest
 
 from common import messages as msg
 from common.keys import Keys
+from common.runtime import instance_name, model_arg, service_parser
 from tests.acl_flows import tap_env
 from tests.procs import hexapod
 from tools import record
-
-pytestmark = pytest.mark.slow
+from tools.launcher import main as up_main
+from tools.launcher import system_specs
 
 ROBOTS = ("alpha", "beta")
 SERVICES = ("sim", "driver", "monitor", "gait", "stabiliser")
@@ -84,6 +85,47 @@ def owner(calls: list[dict]) -> tuple[str, str] | None:
     return None
 
 
+def test_robot_is_the_instance_and_model_the_model() -> None:
+    p = service_parser("x", "")
+    a = p.parse_args(["--robot", "alpha", "--model", "phantomx"])
+    assert (instance_name(a, "phantomx"), model_arg(a)) == ("alpha", "phantomx")
+    a = p.parse_args(["--robot", "phantomx_long"])
+    assert (instance_name(a, "phantomx_long"), model_arg(a)) == ("phantomx_long",
+                                                                "phantomx_long")
+    # a model file's path as --robot: the keys take the model's own name
+    a = p.parse_args(["--robot", "common/robots/phantomx.toml"])
+    assert instance_name(a, "phantomx") == "phantomx"
+    assert model_arg(a) == "common/robots/phantomx.toml"
+    for bad in (["--robot", "a b"], ["--robot", "x/y.toml", "--model", "phantomx"],
+                ["--robot", "a*", "--model", "phantomx"]):
+        with pytest.raises(SystemExit):
+            p.parse_args(bad)
+
+
+def test_a_second_system_joins_the_first_ones_router() -> None:
+    specs = system_specs("beta", "flat", "tcp/127.0.0.1:7447", 0.0, model="phantomx",
+                         router=False)
+    assert "router" not in [s.name for s in specs]
+    for s in specs:
+        i = s.args.index("--robot")
+        assert s.args[i:i + 4] == ["--robot", "beta", "--model", "phantomx"], s
+    sim = next(s for s in specs if s.name == "sim")
+    assert sim.args[sim.args.index("--servo-port") + 1].endswith("beta-servo")
+    assert [s.name for s in system_specs("phantomx", "flat", "tcp/127.0.0.1:1", 0.0)][0] == \
+        "router"
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--robot", "alpha"], "--model M"),  # no model named alpha
+    (["--robot", "a b", "--model", "phantomx"], "only letters"),
+    (["--robot", "alpha", "--model", "nosuch"], "unknown robot 'nosuch'"),
+])
+def test_up_refuses_a_robot_it_cannot_build(args: list[str], says: str, capsys) -> None:
+    assert up_main([*args, "--only", "monitor"]) == 2
+    assert says in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_two_robots_share_a_router_and_keep_to_their_own_keys(router: str, zsession,
                                                               tmp_path: Path) -> None:
     tap = tmp_path / "tap"

@@ -156,8 +156,10 @@ def step_slip(session: zenoh.Session, keys: Keys, w: Watch, leg: int, force: lis
     return w.state.get("class") == "stable"
 
 
-def run(robot: str, endpoint: str, stop: threading.Event | None = None) -> int:
-    """The scenario; :class:`~tools.launcher.Interrupted` when ``stop`` is set."""
+def run(robot: str, endpoint: str, stop: threading.Event | None = None,
+        model: str | None = None) -> int:
+    """The scenario on the robot named ``robot`` (of ``model``, default: ``robot``);
+    :class:`~tools.launcher.Interrupted` when ``stop`` is set."""
     keys = Keys(robot)
     try:
         session = open_session(connect=endpoint, stop=stop)
@@ -174,7 +176,7 @@ def run(robot: str, endpoint: str, stop: threading.Event | None = None) -> int:
         if {"stabiliser", "sim"} <= services:
             # A sideways shove with the middle-left foot on the plate: enough to slide the
             # foot (and make the state critical) on either platform, not to topple it.
-            shove = 15.0 if robot == "phantomx_long" else 25.0
+            shove = 15.0 if (model or robot) == "phantomx_long" else 25.0
             step_slip(session, keys, w, leg=2, force=[0.0, -shove, 0.0], duration=0.4)
         print("[demo] done", flush=True)
         time.sleep(0.1)

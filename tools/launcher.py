@@ -39,6 +39,7 @@ from pathlib import Path
 
 from common.keys import is_name
 from common.messages import SCENES
+from common.model import ModelError, load_model
 from common.runtime import DEFAULT_CONNECT, PARENT_PID_ENV, setup_logging
 
 REPO = Path(__file__).resolve().parents[1]
@@ -356,6 +357,11 @@ def main(argv: list[str]) -> int:
         if not is_name(args.robot):
             raise ValueError(f"--robot {args.robot!r}: a robot's name has only letters, "
                              "digits, '_' and '-' (a model file goes in --model)")
+        try:
+            load_model(args.model or args.robot)
+        except ModelError as exc:
+            hint = "" if args.model else f" (robot {args.robot!r} of a model: --model M)"
+            raise ValueError(f"{exc}{hint}") from None
         if args.connect is None:
             check_listen(args.listen)
         sim_args = sim_physics_args({k: getattr(args, k) for k in SIM_PHYSICS_FLAGS})
@@ -375,7 +381,7 @@ def main(argv: list[str]) -> int:
         if args.demo:
             from tools import demo
 
-            return demo.run(args.robot, endpoint, stop=system.stop_event)
+            return demo.run(args.robot, endpoint, stop=system.stop_event, model=args.model)
         while not system.stop_event.wait(1.0):
             dead = system.check_alive()
             if dead:
