@@ -190,12 +190,12 @@ def test_every_message_is_valid_and_the_deadman_holds(steps, latch, speed, turn)
         for o in out:
             check_schema(o)
             if o.kind == "goal" and "vx" in o.payload:
-                assert abs(o.payload["vx"]) <= speed + 1e-9
-                assert abs(o.payload["wz"]) <= turn + 1e-9
+                assert max(abs(o.payload["vx"]), abs(o.payload["vy"])) <= speed
+                assert abs(o.payload["wz"]) <= turn
             if o.kind == "pose":
-                assert limits.height[0] - 1e-12 <= o.payload["height"] <= limits.height[1] + 1e-12
-                assert abs(o.payload["roll"]) <= limits.roll + 1e-12
-                assert abs(o.payload["pitch"]) <= limits.pitch + 1e-12
+                assert limits.height[0] <= o.payload["height"] <= limits.height[1]
+                assert abs(o.payload["roll"]) <= limits.roll
+                assert abs(o.payload["pitch"]) <= limits.pitch
 
 
 def test_key_decoder() -> None:

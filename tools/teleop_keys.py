@@ -112,7 +112,8 @@ def limits_of(model: RobotModel, max_speed: float, max_turn: float) -> Limits:
     o_l, o_h = model.constraints.orientation
     om = model.critical.orientation_margin
     angle = min(SCHEMA_ANGLE, max(0.0, min(-o_l, o_h) - om))
-    return Limits(max_speed, max_turn, (lo, hi), angle, angle)
+    # to the nanometre / nanoradian, as the steps are (the band's arithmetic leaves 1e-17s)
+    return Limits(max_speed, max_turn, (_clean(lo), _clean(hi)), _clean(angle), _clean(angle))
 
 
 @dataclass(frozen=True)
@@ -145,12 +146,18 @@ class Teleop:
         lim = self.limits
         maxima = (lim.max_speed, lim.max_speed, lim.max_turn)
         return tuple(  # type: ignore[return-value]
-            _clean(d * self.scale * m) for d, m in zip(self.direction, maxima, strict=True))
+            _clamp(_clean(d * self.scale * m), -m, m)
+            for d, m in zip(self.direction, maxima, strict=True))
 
 
 def _clean(v: float) -> float:
     """Rounded so repeated steps do not drift (0.1 + 0.2 ≠ 0.3), and never −0."""
     return round(v, 9) + 0.0
+
+
+def _clamp(v: float, lo: float, hi: float) -> float:
+    """Into [lo, hi], after rounding (a rounded value may lie just outside)."""
+    return min(hi, max(lo, v))
 
 
 def _goal(state: Teleop) -> Out:
@@ -232,7 +239,7 @@ def _pose(state: Teleop, key: str) -> tuple[Teleop, list[Out]]:
         step = HEIGHT_STEP if index == 0 else ANGLE_STEP
         lo, hi = (lim.height if index == 0 else
                   ((-lim.roll, lim.roll) if index == 1 else (-lim.pitch, lim.pitch)))
-        p[index] = _clean(min(hi, max(lo, p[index] + sign * step)))
+        p[index] = _clamp(_clean(p[index] + sign * step), lo, hi)
         pose = (p[0], p[1], p[2])
         if pose == state.pose:
             what = ("height", "roll", "pitch")[index]
@@ -260,9 +267,8 @@ def on_status(state: Teleop, status: dict[str, Any]) -> Teleop:
     h, r, p = (float(v) for v in status["pose"])
     if not all(math.isfinite(v) for v in (h, r, p)):
         return replace(state, pose_known=True)
-    pose = (_clean(min(lim.height[1], max(lim.height[0], h))),
-            _clean(min(lim.roll, max(-lim.roll, r))),
-            _clean(min(lim.pitch, max(-lim.pitch, p))))
+    pose = (_clamp(_clean(h), *lim.height), _clamp(_clean(r), -lim.roll, lim.roll),
+            _clamp(_clean(p), -lim.pitch, lim.pitch))
     return replace(state, pose=pose, accepted=pose, pose_known=True)
 
 
