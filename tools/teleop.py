@@ -134,8 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     log = setup_logging(args.log_level, "teleop")
     try:
         model = load_model(model_arg(args))
-    except ModelError as exc:
-        print(f"hexapod teleop: {exc}", file=sys.stderr)
+    except ModelError as exc:  # the model sets the pose band
+        hint = "" if args.model else f" (robot {args.robot!r} of a model: --model M)"
+        print(f"hexapod teleop: {exc}{hint}", file=sys.stderr)
         return 2
     robot = instance_name(args, model.name)
     keys = Keys(robot)
