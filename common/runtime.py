@@ -1,6 +1,6 @@
 """What every service's entry point shares: arguments, logging, clean shutdown.
 
-Pure standard library (the board-side driver uses it too).
+Pure standard library and common.keys (the board-side driver uses it too).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Sequence
 
 from common.keys import is_name
 
@@ -32,7 +33,9 @@ class _ServiceParser(argparse.ArgumentParser):
     """Checks ``--robot`` / ``--model`` together once parsed (a bad name is a usage error,
     not a crash at the first key)."""
 
-    def parse_known_args(self, args=None, namespace=None):  # type: ignore[no-untyped-def, override]
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
         ns, rest = super().parse_known_args(args, namespace)
         if isinstance(getattr(ns, "robot", None), str) and hasattr(ns, "model"):
             try:
