@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -763,7 +764,9 @@ def save(trees: TreeSet, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {name: getattr(trees, name) for name in _ARRAYS}
-    tmp = path.with_name(path.name + ".tmp")
+    # One temporary file per process: two stabilisers of one model (two robots) may grow
+    # and save the same cache at once; the last whole file wins.
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
         np.savez_compressed(fh, meta=np.array(json.dumps(trees.meta, sort_keys=True)), **arrays)
     tmp.replace(path)
