@@ -132,7 +132,7 @@ def test_two_robots_share_a_router_and_keep_to_their_own_keys(router: str, zsess
     env = {**tap_env(tap), "HEXAPOD_RUN_DIR": str(tmp_path / "run")}
     truth = Truth(zsession)
     systems = {robot: hexapod("up", "--robot", robot, "--model", "phantomx", "--connect", router,
-                              "--stabiliser", "off", "--no-telemetry", "--quiet",
+                              "--stabiliser", "off", "--no-telemetry",
                               "--only", ",".join(SERVICES), env=env)
                for robot in ROBOTS}
     rec_path = tmp_path / "alpha.mcap"
@@ -148,7 +148,8 @@ def test_two_robots_share_a_router_and_keep_to_their_own_keys(router: str, zsess
                        "--timeout", "120")
         beta_before = truth.xy("beta")
         alpha_before = truth.xy("alpha")
-        assert walk.popen.wait(timeout=150) == 0, walk.output()
+        assert walk.popen.wait(timeout=150) == 0, (
+            walk.output() + "\nalpha's system:\n" + "\n".join(systems["alpha"].lines[-80:]))
         assert "reached" in walk.output()
         alpha_after, beta_after = truth.xy("alpha"), truth.xy("beta")
         assert math.dist(alpha_before, alpha_after) > 0.06, (alpha_before, alpha_after)
