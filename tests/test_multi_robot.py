@@ -136,7 +136,7 @@ def test_two_robots_share_a_router_and_keep_to_their_own_keys(router: str, zsess
                               "--only", ",".join(SERVICES), env=env)
                for robot in ROBOTS}
     rec_path = tmp_path / "alpha.mcap"
-    rec = None
+    rec = walk = None
     try:
         for proc in systems.values():
             line = proc.wait_for("system up", timeout=300)
@@ -161,6 +161,8 @@ def test_two_robots_share_a_router_and_keep_to_their_own_keys(router: str, zsess
             assert proc.alive(), proc.output()
     finally:
         truth.close()
+        if walk is not None:
+            walk.stop()
         if rec is not None:
             assert rec.stop() == 0, rec.output()
         for proc in systems.values():
