@@ -21,6 +21,7 @@ import math
 import os
 import queue
 import select
+import signal
 import sys
 import termios
 import threading
@@ -143,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     state = tk.Teleop(tk.limits_of(model, args.max_speed, args.max_turn), latch=args.latch,
                       hold=args.hold)
     stop = stop_event()
+    # The terminal closed (ssh dropped): stop the robot on the way out, as on Ctrl-C.
+    signal.signal(signal.SIGHUP, lambda _signum, _frame: stop.set())
     try:
         session = open_session(connect=args.connect, config_file=args.zenoh_config, stop=stop)
     except SessionAborted as exc:
