@@ -32,6 +32,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from common.model import RobotModel, load_model  # noqa: E402
+from common.paths import var_dir  # noqa: E402
 from services.stabiliser import trees as tr  # noqa: E402
 from services.stabiliser.nn import LSH, ExactNN, LSHStats  # noqa: E402
 
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hexapod bench nn", description=__doc__.split("\n")[0])
     p.add_argument("--robot", default="phantomx")
     p.add_argument("--nodes", type=int, nargs="+", default=[4000, 20000, 100000])
-    p.add_argument("--trees-dir", type=Path, default=REPO / "var" / "bench")
+    p.add_argument("--trees-dir", type=Path, default=var_dir() / "bench")
     p.add_argument("--queries", type=int, default=400)
     p.add_argument("--grid", choices=["small", "full"], default="small")
     p.add_argument("--seed", type=int, default=123)

@@ -200,8 +200,10 @@ def test_bundle_holds_only_what_the_board_needs(tmp_path: Path) -> None:
     assert mode(out) == 0o600
     with tarfile.open(out) as tar:
         names = sorted(tar.getnames())
-    assert names == ["tls/ca.pem", "tls/pandaboard.key", "tls/pandaboard.pem",
-                     "users/driver.password"]
+    # The secrets, and the installer (no wheelhouse unless asked for: --wheels).
+    assert names == ["board/99-hexapod.rules", "board/hexapod-driver.service",
+                     "board/install.sh", "tls/ca.pem", "tls/pandaboard.key",
+                     "tls/pandaboard.pem", "users/driver.password"]
 
 
 # --------------------------------------------------------------------------- the ACL's role table
@@ -384,7 +386,8 @@ def test_systemd_unit(tmp_path: Path) -> None:
     exe.chmod(0o755)
     rendered = tmp_path / "hexapod-driver.service"
     rendered.write_text(unit.replace("@PREFIX@", str(tmp_path))
-                        .replace("@CONFIG@", str(tmp_path / "driver.json5")))
+                        .replace("@CONFIG@", str(tmp_path / "driver.json5"))
+                        .replace("@DOCS@", str(REPO / "deploy" / "README.md")))
     r = subprocess.run(["systemd-analyze", "verify", "--man=no", str(rendered)],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -413,9 +416,50 @@ def test_install_script() -> None:
     r = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     text = path.read_text()
-    assert "--no-deps -e" in text and "MSGPACK_PUREPYTHON=1" in text
-    for pkg in ("pyserial", "eclipse-zenoh", "msgpack"):
-        assert pkg in text
-    assert "numpy" not in text.split("pip\" install")[1].split("\n")[0]
+    # A normal install (never editable: the unit cannot see a checkout under /home),
+    # offline from a wheelhouse when there is one. tests/test_board_install.py runs it.
+    pip_lines = [ln for ln in text.splitlines() if "pip" in ln and "install" in ln]
+    assert pip_lines and not any(" -e " in ln or "--editable" in ln for ln in pip_lines)
+    assert "--no-index --find-links" in text
+    assert "MSGPACK_PUREPYTHON=1" in text
     r = subprocess.run(["bash", str(path), "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "--secrets" in r.stdout
+
+
+@needs_openssl
+def test_bundle_says_which_board_wheels_it_could_not_get(tmp_path: Path, monkeypatch,
+                                                         capsys) -> None:
+    """No network here: pip is replaced by one that has every wheel but the board's zenoh,
+    as when PyPI has no armv7 wheel of the pinned version. It is said, never faked."""
+    deploy.make_credentials(tmp_path)
+    deploy.make_certs(tmp_path / "tls", quiet=True)
+
+    def own(directory: Path, source: Path | None = None) -> Path:
+        path = directory / "hexapod_stabiliser-0.1.0-py3-none-any.whl"
+        path.write_bytes(b"own")
+        return path
+
+    def pip(args: list[str], env=None) -> subprocess.CompletedProcess[str]:
+        dest = Path(args[args.index("--dest" if "--dest" in args else "--wheel-dir") + 1])
+        pin = args[-1]
+        if pin.startswith("eclipse-zenoh=="):
+            assert "--platform" in args and "linux_armv7l" in args
+            return subprocess.CompletedProcess(args, 1, "", "ERROR: No matching distribution")
+        name = pin.split("==")[0].replace("-", "_")
+        (dest / f"{name}-{pin.split('==')[1]}-py3-none-any.whl").write_bytes(b"w")
+        return subprocess.CompletedProcess(args, 0, "", "")
+
+    monkeypatch.setattr(deploy, "own_wheel", own)
+    monkeypatch.setattr(deploy, "_pip", pip)
+    out = tmp_path / "b.tar"
+    code = deploy.main(["bundle", "--secrets", str(tmp_path), "--wheels", "--out", str(out)])
+    printed = capsys.readouterr()
+    assert code == 1 and "incomplete" in printed.err
+    assert "MISSING  no manylinux_2_17_armv7l/manylinux2014_armv7l/linux_armv7l wheel of " \
+           "eclipse-zenoh==" in printed.out
+    with tarfile.open(out) as tar:
+        names = tar.getnames()
+        manifest = tar.extractfile("wheels/MANIFEST.txt").read().decode()
+    assert not any("zenoh" in n for n in names if n.endswith(".whl"))
+    assert {"wheels/hexapod_stabiliser-0.1.0-py3-none-any.whl"} < set(names)
+    assert "MISSING" in manifest and "eclipse-zenoh" in manifest

@@ -41,8 +41,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.paths import checkout_root, deploy_dir, robot_help, var_dir
 from tools.launcher import (
-    REPO,
     Interrupted,
     ServiceSpec,
     System,
@@ -51,7 +51,8 @@ from tools.launcher import (
     telemetry_args,
 )
 
-DEPLOY = REPO / "deploy"
+DEPLOY = deploy_dir()  # package data: the same files in a checkout and an installed package
+BOARD_FILES = ("install.sh", "hexapod-driver.service", "99-hexapod.rules")
 HOSTS = ("pandaboard", "laptop", "onebox")
 
 # Every user of the router's dictionary; the ACL in deploy/laptop/router.json5.in has one
@@ -87,7 +88,7 @@ class DeployError(RuntimeError):
 
 
 def default_secrets_dir() -> Path:
-    return Path(os.environ.get("HEXAPOD_SECRETS", REPO / "var" / "secrets"))
+    return Path(os.environ.get("HEXAPOD_SECRETS", var_dir() / "secrets"))
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -459,23 +460,171 @@ def client_config(path: Path, connect_timeout_ms: int | None = None):
     return conf
 
 
-def make_bundle(secrets_dir: Path, out: Path) -> Path:
-    """A tar of what the board needs — never the CA's key or the other users' passwords."""
-    members = [Path("tls/ca.pem"), Path("tls/pandaboard.pem"), Path("tls/pandaboard.key"),
-               Path("users/driver.password")]
-    missing = [str(secrets_dir / m) for m in members if not (secrets_dir / m).is_file()]
+SECRET_MEMBERS = (Path("tls/ca.pem"), Path("tls/pandaboard.pem"), Path("tls/pandaboard.key"),
+                  Path("users/driver.password"))
+
+# The board's wheelhouse: how each of the package's dependencies gets a wheel the board
+# (32-bit ARM, no compiler needed) can install offline. The versions are the laptop's
+# own (the board's zenoh must speak to the laptop's router).
+#   pure:        a py3-none-any wheel from PyPI;
+#   purepython:  built here with MSGPACK_PUREPYTHON=1 (msgpack has no armv7 wheel; its
+#                pure-Python fallback is all the driver needs);
+#   binary:      the board's platform wheel from PyPI (eclipse-zenoh is Rust).
+BOARD_DEPS: dict[str, str] = {"pyserial": "pure", "msgpack": "purepython",
+                              "eclipse-zenoh": "binary"}
+BOARD_PLATFORMS = ("manylinux_2_17_armv7l", "manylinux2014_armv7l", "linux_armv7l")
+BOARD_PYTHON = "3.11"
+OFFLINE_ENV = "HEXAPOD_BUNDLE_NO_DOWNLOAD"
+
+
+@dataclass
+class Wheelhouse:
+    """The wheels gathered for the board, and what could not be had (said, never faked)."""
+
+    directory: Path
+    wheels: list[Path] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+
+    def manifest(self) -> str:
+        lines = [f"wheel    {w.name}" for w in self.wheels]
+        lines += [f"MISSING  {m}" for m in self.missing]
+        return "\n".join(lines) + "\n"
+
+
+def _pip(args: list[str], env: Mapping[str, str] | None = None
+         ) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "pip", *args], capture_output=True, text=True,
+                          check=False, env={**os.environ, **(env or {})})
+
+
+def _new_wheels(directory: Path, before: set[Path]) -> list[Path]:
+    return sorted(set(directory.glob("*.whl")) - before)
+
+
+# What a wheel is built from (pyproject.toml's packages and the files it names).
+SOURCE_PARTS = ("pyproject.toml", "README.md", "LICENSE", "common", "services", "tools",
+                "experiments", "deploy", "benchmarks")
+
+
+def own_wheel(directory: Path, source: Path | None = None) -> Path:
+    """This package's wheel, built from its checkout (no network: the build backend must
+    be installed here, setuptools >= 77).
+
+    Built from a clean copy: setuptools' build/ folder in a checkout keeps files that
+    were since deleted, and would put them in the wheel.
+    """
+    source = source or checkout_root()
+    if source is None:
+        raise DeployError("--wheels builds this package's wheel from its checkout; none "
+                          "found (run it from a clone of the repository)")
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="hexapod-wheel-") as tmp:
+        copy = Path(tmp) / "src"
+        ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "rendered", "*.key",
+                                        "*.password", "*.pem", "usrpwd.txt")
+        for part in SOURCE_PARTS:
+            src = source / part
+            if src.is_dir():
+                shutil.copytree(src, copy / part, ignore=ignore)
+            elif src.is_file():
+                copy.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(src, copy / part)
+        before = set(directory.glob("*.whl"))
+        r = _pip(["wheel", "--no-deps", "--no-build-isolation", "--wheel-dir",
+                  str(directory), str(copy)])
+    new = [w for w in _new_wheels(directory, before) if w.name.startswith("hexapod_")]
+    if r.returncode != 0 or not new:
+        raise DeployError(f"building the wheel of {source} failed (setuptools >= 77 "
+                          f"installed?): {(r.stderr or r.stdout).strip()[-600:]}")
+    return new[0]
+
+
+def _installed_version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        raise DeployError(f"{dist} is not installed here: its version for the board is "
+                          "the laptop's own") from None
+
+
+def dependency_wheel(dist: str, how: str, directory: Path, platforms: Iterable[str],
+                     python: str) -> tuple[list[Path], str | None]:
+    """Fetch one dependency's wheel for the board; returns (wheels, why missing or None)."""
+    pin = f"{dist}=={_installed_version(dist)}"
+    before = set(directory.glob("*.whl"))
+    if how == "purepython":
+        r = _pip(["wheel", "--no-deps", "--no-binary", dist, "--wheel-dir", str(directory),
+                  pin], env={"MSGPACK_PUREPYTHON": "1"})
+    else:
+        cmd = ["download", "--no-deps", "--only-binary=:all:", "--dest", str(directory),
+               "--python-version", python, "--implementation", "cp"]
+        if how == "binary":
+            for plat in platforms:
+                cmd += ["--platform", plat]
+        r = _pip([*cmd, pin])
+    new = _new_wheels(directory, before)
+    if how == "purepython":
+        new = [w for w in new if w.name.endswith("-none-any.whl")]
+    if r.returncode == 0 and new:
+        return new, None
+    what = (f"no {'/'.join(platforms)} wheel of {pin} on the package index" if how == "binary"
+            else f"no pure-Python wheel of {pin} could be had")
+    detail = (r.stderr or r.stdout).strip().splitlines()
+    return [], f"{what} ({detail[-1] if detail else 'pip said nothing'})"
+
+
+def make_wheelhouse(directory: Path, download: bool = True, source: Path | None = None,
+                    platforms: Iterable[str] = BOARD_PLATFORMS,
+                    python: str = BOARD_PYTHON) -> Wheelhouse:
+    """The board's wheels: this package's own, and (``download``) its dependencies'."""
+    directory.mkdir(parents=True, exist_ok=True)
+    house = Wheelhouse(directory, [own_wheel(directory, source)])
+    platforms = tuple(platforms)
+    for dist, how in BOARD_DEPS.items():
+        if not download:
+            house.missing.append(f"{dist} (not downloaded: --no-download or ${OFFLINE_ENV}; "
+                                 "the board then needs it from the package index)")
+            continue
+        wheels, why = dependency_wheel(dist, how, directory, platforms, python)
+        house.wheels += wheels
+        if why:
+            house.missing.append(why)
+    return house
+
+
+def _add_file(tar: tarfile.TarFile, path: Path, arcname: str, mode: int) -> None:
+    info = tar.gettarinfo(str(path), arcname=arcname)
+    info.uid = info.gid = 0
+    info.uname = info.gname = "root"
+    info.mode = mode
+    with open(path, "rb") as src:
+        tar.addfile(info, src)
+
+
+def make_bundle(secrets_dir: Path, out: Path, wheelhouse: Wheelhouse | None = None) -> Path:
+    """A tar of what the board needs: its secrets (never the CA's key or the other users'
+    passwords), the installer (``board/``) and, given one, the wheelhouse (``wheels/``)."""
+    missing = [str(secrets_dir / m) for m in SECRET_MEMBERS if not (secrets_dir / m).is_file()]
     if missing:
         raise DeployError(f"cannot bundle, missing: {', '.join(missing)}")
+    board = DEPLOY / "pandaboard"
     out.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "wb") as f, tarfile.open(fileobj=f, mode="w") as tar:
-        for m in members:
-            info = tar.gettarinfo(str(secrets_dir / m), arcname=str(m))
-            info.uid = info.gid = 0
-            info.uname = info.gname = "root"
-            info.mode = 0o600
-            with open(secrets_dir / m, "rb") as src:
-                tar.addfile(info, src)
+        for m in SECRET_MEMBERS:
+            _add_file(tar, secrets_dir / m, str(m), 0o600)
+        for name in BOARD_FILES:
+            _add_file(tar, board / name, f"board/{name}", 0o700 if name.endswith(".sh")
+                      else 0o600)
+        if wheelhouse is not None:
+            for w in wheelhouse.wheels:
+                _add_file(tar, w, f"wheels/{w.name}", 0o644)
+            manifest = wheelhouse.directory / "MANIFEST.txt"
+            manifest.write_text(wheelhouse.manifest(), encoding="utf-8")
+            _add_file(tar, manifest, "wheels/MANIFEST.txt", 0o644)
     return out
 
 
@@ -765,6 +914,27 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bundle(args: argparse.Namespace) -> int:
+    import tempfile
+
+    out = args.out or args.secrets / "pandaboard-bundle.tar"
+    if not args.wheels:
+        print(make_bundle(args.secrets, out))
+        return 0
+    with tempfile.TemporaryDirectory(prefix="hexapod-wheels-") as tmp:
+        house = make_wheelhouse(Path(tmp), download=not args.no_download,
+                                platforms=args.platform or BOARD_PLATFORMS,
+                                python=args.python_version)
+        print(make_bundle(args.secrets, out, house))
+    print(house.manifest(), end="")
+    fetched = [m for m in house.missing if "not downloaded" not in m]
+    if fetched:
+        print("hexapod deploy bundle: the wheelhouse is incomplete (above): the board "
+              "cannot install offline without these", file=sys.stderr)
+        return 1
+    return 0
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -798,17 +968,32 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"pandaboard: router endpoint (default tls/{DEFAULT_ROUTER_HOST}:"
                         f"{TLS_PORT})")
 
-    b = sub.add_parser("bundle", help="tar of the board's secrets (CA cert, its key, password)")
+    b = sub.add_parser("bundle", help="tar for the board: its secrets (CA cert, its key, "
+                       "password), the installer, and with --wheels a wheelhouse")
     _add_common(b)
     b.add_argument("--out", type=Path, default=None, metavar="FILE")
+    b.add_argument("--wheels", action="store_true",
+                   help="add wheels/ so the board installs offline: this package's wheel "
+                        "(built from the checkout) and its dependencies' for the board")
+    b.add_argument("--no-download", action="store_true",
+                   default=os.environ.get(OFFLINE_ENV, "") not in ("", "0"),
+                   help=f"--wheels: this package's wheel only, nothing fetched (also "
+                        f"${OFFLINE_ENV}=1)")
+    b.add_argument("--platform", action="append", default=None, metavar="TAG",
+                   help=f"--wheels: the board's wheel platform tags (default "
+                        f"{' '.join(BOARD_PLATFORMS)}; repeatable)")
+    b.add_argument("--python-version", default=BOARD_PYTHON, metavar="X.Y",
+                   help="--wheels: the board's Python (default %(default)s)")
 
     u = sub.add_parser("up", help="bring a host up and report what runs")
     _add_common(u)
     u.add_argument("--host", required=True, choices=HOSTS)
     u.add_argument("--dry-run", action="store_true", help="print the plan, start nothing")
-    u.add_argument("--robot", default=os.environ.get("HEXAPOD_ROBOT", "phantomx"))
+    u.add_argument("--robot", default=os.environ.get("HEXAPOD_ROBOT", "phantomx"),
+                   help=robot_help("the robot (its name in the keys, and its model)"))
     u.add_argument("--scene", default="flat", choices=["flat", "plate", "slope"])
-    u.add_argument("--record", default="var/recordings/deploy-{robot}.rrd", metavar="FILE",
+    u.add_argument("--record", default=str(var_dir() / "recordings" / "deploy-{robot}.rrd"),
+                   metavar="FILE",
                    help="write the telemetry to this .rrd (default %(default)s)")
     u.add_argument("--live", action="store_true", help="also open a rerun viewer")
     u.add_argument("--viewer", default=None, metavar="URL",
@@ -854,9 +1039,7 @@ def main(argv: list[str]) -> int:
                 print(f"{name:<11} {path}")
             return 0
         if args.cmd == "bundle":
-            out = args.out or args.secrets / "pandaboard-bundle.tar"
-            print(make_bundle(args.secrets, out))
-            return 0
+            return cmd_bundle(args)
         if args.cmd == "up":
             return cmd_up(args)
         return cmd_status(args)

@@ -34,6 +34,7 @@ from typing import TextIO
 
 from common import calibration
 from common.model import ModelError, load_model
+from common.paths import robot_help
 from common.protocol import ax18a
 from common.protocol.dynamixel import MAX_ID
 from services.driver.dynamixel_bus import DEFAULT_BAUD, BusError, DynamixelBus
@@ -308,17 +309,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("name", metavar="NAME")
     s.add_argument("value", type=int, metavar="VALUE")
     s.add_argument("--robot", default=None,
-                   help="also keep a Goal Position inside this robot's safe joint range")
+                   help="also keep a Goal Position inside this robot's safe joint range "
+                        f"({robot_help()})")
 
     sub.add_parser("registers", help="the AX-18A control table")
 
     s = sub.add_parser("calibrate", help="measure joint offsets in the reference pose")
     s.add_argument("--robot", default=os.environ.get("HEXAPOD_ROBOT", "phantomx"),
                    help="the robot (names the calibration file and, by default, the model)")
-    s.add_argument("--model", default=None, help="the robot model (default: --robot)")
+    s.add_argument("--model", default=None, help=f"{robot_help()} (default: --robot)")
     s.add_argument("--out", default=None, metavar="FILE",
-                   help="where to write (default var/calibration/ROBOT.toml, under "
-                        "$HEXAPOD_HOME/var when set)")
+                   help="where to write (default var/calibration/ROBOT.toml: var/ is "
+                        "$HEXAPOD_HOME/var when set, else a checkout's, else the user's "
+                        "data directory)")
     s.add_argument("--samples", type=int, default=5,
                    help="readings per servo, median taken (default 5)")
     s.add_argument("--yes", action="store_true",

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from common.model import ModelError, load_model
+from common.paths import robot_help
 
 
 def parse_degrees(spec: str) -> list[float]:
@@ -49,7 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hexapod trees", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="grow the RRT* trees of every inclination and save them")
-    b.add_argument("--robot", default=os.environ.get("HEXAPOD_ROBOT", "phantomx"))
+    b.add_argument("--robot", default=os.environ.get("HEXAPOD_ROBOT", "phantomx"),
+                   help=robot_help())
     b.add_argument("--inclinations", type=parse_degrees, default=parse_degrees("-20:20:5"),
                    metavar="DEG", help="ground pitch values, degrees (default -20:20:5)")
     b.add_argument("--roll", type=parse_degrees, default=[0.0], metavar="DEG",
@@ -64,7 +66,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     i = sub.add_parser("info", help="summarise a tree file")
     i.add_argument("file", type=Path)
-    i.add_argument("--robot", default=None, help="also check the file against this model")
+    i.add_argument("--robot", default=None,
+                   help=f"also check the file against this model ({robot_help()})")
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 
