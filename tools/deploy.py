@@ -88,7 +88,14 @@ class DeployError(RuntimeError):
 
 
 def default_secrets_dir() -> Path:
-    return Path(os.environ.get("HEXAPOD_SECRETS", var_dir() / "secrets"))
+    """``$HEXAPOD_SECRETS``; else, on a board install.sh set up, its /etc/hexapod/secrets;
+    else ``secrets/`` under var/."""
+    env = os.environ.get("HEXAPOD_SECRETS")
+    if env:
+        return Path(env)
+    if UNIT_PATH.is_file() and BOARD_SECRETS.is_dir():
+        return BOARD_SECRETS
+    return var_dir() / "secrets"
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -940,7 +947,8 @@ def cmd_bundle(args: argparse.Namespace) -> int:
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--secrets", type=Path, default=default_secrets_dir(), metavar="DIR",
-                   help="secrets directory (default var/secrets or $HEXAPOD_SECRETS)")
+                   help="secrets directory (default $HEXAPOD_SECRETS, else the board's "
+                        f"{BOARD_SECRETS} where install.sh made it, else var/secrets)")
 
 
 def _parser() -> argparse.ArgumentParser:

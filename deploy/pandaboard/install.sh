@@ -148,7 +148,7 @@ if [ -n "$wheels" ]; then
   "${pip[@]}" --no-index --find-links "$wheels" --upgrade "$dist"
 else
   src="$(cd "$here/../.." && pwd)"
-  [ -f "$src/pyproject.toml" ] && [ -d "$src/common" ] ||
+  { [ -f "$src/pyproject.toml" ] && [ -d "$src/common" ]; } ||
     die "no wheelhouse (--wheels DIR or the bundle's wheels/) and no checkout at $src"
   echo "   from the checkout $src (the package index gives the dependencies)"
   # msgpack has no armv7 wheel: its pure-Python fallback needs no compiler on the board.
@@ -168,7 +168,6 @@ PY
 )
 
 echo "== secrets $etc/secrets"
-install -d -m 0755 "$ROOT/etc"
 install -d -m 0750 "$E" "$E/secrets"
 tar -C "$bundle" -cf - tls/ca.pem tls/pandaboard.pem tls/pandaboard.key \
   users/driver.password | tar -C "$E/secrets" -xf - --no-same-owner
@@ -189,7 +188,7 @@ rules="$(sed -e "s/@SERVO_SERIAL@/${servo_serial}/g" -e "s/@IMU_SERIAL@/${imu_se
 rules="$(sed -e '/ATTRS{serial}==""/s/^/# (serial not given) /' <<<"$rules")"
 [ -n "$servo_serial" ] || echo "   no --servo-serial: only a USB2AX gets /dev/hexapod-servo"
 [ -n "$imu_serial" ] || echo "   no --imu-serial: no /dev/hexapod-imu (the driver runs without IMU)"
-install -d -m 0755 "$ROOT/etc/udev/rules.d"
+mkdir -p "$ROOT/etc/udev/rules.d"   # mkdir: an existing system folder keeps its mode
 printf '%s\n' "$rules" >"$ROOT/etc/udev/rules.d/99-hexapod.rules"
 if [ -z "$ROOT" ]; then
   udevadm control --reload-rules
@@ -197,7 +196,7 @@ if [ -z "$ROOT" ]; then
 fi
 
 echo "== systemd hexapod-driver.service"
-install -d -m 0755 "$ROOT/etc/systemd/system"
+mkdir -p "$ROOT/etc/systemd/system"
 # The installed package's deploy/README.md, by its name on the board.
 docs="$(cd / && "$venv/bin/python" -c 'from common.paths import deploy_dir; print(deploy_dir())')"
 docs="${docs#"$ROOT"}/README.md"
