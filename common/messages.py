@@ -638,6 +638,9 @@ GAIT_CONTROL = Schema(
         "nominal": (f_floats(N_JOINTS, -ANGLE, ANGLE), OPT),
         # With set_nominal: footholds on the observed ground, body level.
         "level": (F_BOOL, OPT),
+        # With set_nominal: legs to lift first when walking resumes (a foot that slipped
+        # steps off the ground it slipped on instead of bearing load there again).
+        "swing_first": (f_list(f_int(0, N_LEGS - 1), N_LEGS), OPT),
         # With pose: body offsets within the constraints.
         "height": (f_num(-0.2, 0.2), OPT),  # m
         "roll": (f_num(-0.5, 0.5), OPT),  # rad

@@ -152,6 +152,17 @@ def test_hand_over_pause_set_nominal_resume() -> None:
     assert e.generator.mode == "walking" and e.owner is None
 
 
+def test_hand_back_with_swing_first_lifts_that_leg_first() -> None:
+    e = make()
+    t = walking(e)
+    e.on_control({"op": "pause", "owner": "stabiliser"}, t)
+    q = [float(v) for v in nominal_joints(MODEL)]
+    e.on_control({"op": "set_nominal", "joints": q, "nominal": q, "swing_first": [3]}, t)
+    e.on_control({"op": "resume"}, t)
+    run(e, t, DT)
+    assert not e.generator.legs[3].stance
+
+
 def test_unknown_state_pauses_until_a_new_goal_after_sensing_is_back() -> None:
     e = make()
     e.on_state(state("unknown", ("imu_missing",)), 0.0)  # at start-up: no pause

@@ -358,6 +358,43 @@ def test_set_nominal_from_a_displaced_stance_steps_onto_the_nominal(model: Robot
     assert np.max(np.abs(outs[0].tips - here)) < 0.01
 
 
+@pytest.mark.parametrize("gait", GAITS)
+@pytest.mark.parametrize("leg", range(6))
+def test_set_nominal_swing_first_lifts_that_leg_at_once(model: RobotModel, gait: str,
+                                                         leg: int) -> None:
+    """A recovery that re-placed a slipped foot hands back with ``swing_first``: the
+    first tick after the resume lifts that foot (off the ground it slipped on), and the
+    walk goes on to its goal as before."""
+    gen = GaitGenerator(model, replace(default_params(model), gait=gait))
+    gen.set_goal(0.4, 0.0)
+    for _ in range(37):
+        gen.tick(DT)
+    gen.pause()
+    q = ik_body_strict(model, np.asarray(model.nominal_tips, dtype=float))
+    gen.set_nominal(q, swing_first=[leg])
+    assert all(lg.stance for lg in gen.legs)  # it stands on all six until it walks
+    gen.resume()
+    first = gen.tick(DT)
+    assert not gen.legs[leg].stance, "the slipped leg did not lift first"
+    sched = gait_schedule(gait)
+    lifted = [i for i in range(6) if not gen.legs[i].stance]
+    swinging = np.flatnonzero(~sched.phases(gen.phase).stance)
+    assert set(lifted) <= set(swinging.tolist())
+    assert first.ok
+    outs = _walk(gen)
+    assert outs[-1].mode == "idle" and all(o.ok for o in outs)
+    assert np.hypot(*(outs[-1].odometry[:2] - [0.4, 0.0])) < 0.01
+
+
+def test_set_nominal_refuses_a_swing_first_leg_out_of_range(model: RobotModel) -> None:
+    gen = GaitGenerator(model)
+    q = ik_body_strict(model, np.asarray(model.nominal_tips, dtype=float))
+    phase = gen.phase
+    with pytest.raises(ValueError, match="swing_first"):
+        gen.set_nominal(q, swing_first=[6])
+    assert gen.phase == phase
+
+
 def test_unreachable_stride_is_reduced_and_reported() -> None:
     model = load_model("phantomx_long")
     gen = GaitGenerator(model, GaitParams(stride=0.3, lateral_stride=0.25, step_height=0.1))

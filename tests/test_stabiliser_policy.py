@@ -233,6 +233,7 @@ def test_a_recovery_pauses_acquires_streams_and_hands_back_in_order() -> None:
     q = w.query("set_nominal")
     assert q.fields["joints"] == pytest.approx(list(Q0 + 0.01))
     assert q.fields["nominal"] == pytest.approx(list(Q0)) and q.fields["level"] is True
+    assert "swing_first" not in q.fields  # no foot slipped: the gait goes on as it was
     w.answer("set_nominal", {"mode": "paused"})
     w.answer("resume", {"mode": "idle"})
     assert w.ops() == ["pause", "acquire", "release", "set_nominal", "resume"]
@@ -478,6 +479,9 @@ def test_a_slip_is_unloaded_and_re_placed(recoveries: TreeRecoveries) -> None:
     assert fin.cls == "stable"
     w.state(cls="stable", seq=8, joints=qs[-1])
     assert w.names()[-1] == "recovered"
+    w.release_ok()
+    # Walking resumes with the slipped foot's swing (off the ground it slipped on).
+    assert w.query("set_nominal").fields["swing_first"] == [0]
 
 
 def test_a_lost_leg_is_never_loaded_then_re_armed_and_re_placed(

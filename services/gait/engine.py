@@ -223,7 +223,7 @@ class GaitEngine:
             g.set_nominal(validate_nominal(self.model, m["joints"], walk_on=nominal is None),
                           None if nominal is None else validate_nominal(self.model, nominal,
                                                                         walk_on=True),
-                          level=m.get("level"))
+                          level=m.get("level"), swing_first=m.get("swing_first") or ())
             self.stand_up = []  # it stands where it was told
         elif op == "pose":
             t = g.pose_target

@@ -314,17 +314,22 @@ class GaitGenerator:
             self._pending_params = params
 
     def set_nominal(self, joints: ArrayLike, nominal: ArrayLike | None = None,
-                    level: bool | None = None) -> None:
+                    level: bool | None = None, swing_first: Sequence[int] = ()) -> None:
         """The robot now stands at ``joints`` (e.g. after a recovery), all feet on the
         ground: continue the gait from there, with the tips of ``nominal`` (default: of
         ``joints``) as the nominal stance. Feet away from it are stepped onto it by their
         next swing (until then the governor keeps them inside their stride bounds).
         ``level``: footholds on the observed ground in the level frame from now on
-        (:attr:`GaitParams.terrain`). The body pose goes back to none: the stance given
-        is the one to walk on."""
+        (:attr:`GaitParams.terrain`). ``swing_first``: the gait's phase moves to the
+        lift-off of the first of these legs, so that it (and the legs that swing with it)
+        steps first when walking resumes; the others are then at the start of their stance
+        or in a swing of their own, as the schedule has them. The body pose goes back to
+        none: the stance given is the one to walk on."""
         q = np.asarray(joints, dtype=float).reshape(18)
         if not np.all(np.isfinite(q)):
             raise ValueError("set_nominal: joints must be finite")
+        if any(not 0 <= int(i) < N_LEGS for i in swing_first):
+            raise ValueError(f"set_nominal: swing_first legs must be 0..5, got {list(swing_first)}")
         if nominal is not None:
             qn = np.asarray(nominal, dtype=float).reshape(18)
             if not np.all(np.isfinite(qn)):
@@ -336,6 +341,11 @@ class GaitGenerator:
             self._set_stance(q)
         if level is not None and self.params is not None:
             self.params = replace(self.params, terrain=bool(level))
+        if len(swing_first):
+            leg = int(swing_first[0])
+            # ψ_leg = β: its stance ends now, the next tick lifts it (schedule.leg_phase).
+            self.phase = (self.schedule.duty_factor + self.schedule.offsets[leg]) % 1.0
+            self._sync_leg_phases()
         self.velocity[:] = 0.0
         self.pose = self.pose_target = BodyPose()
         self._pose_lift = self._pose_lift_final = math.inf

@@ -649,10 +649,14 @@ class StabiliserPolicy:
             return self._done(now)
         rec = ep.rec
         if rec is not None and rec.here is not None:
-            return self._ask("gait", "set_nominal",
-                             {"op": "set_nominal", "joints": [float(v) for v in rec.here],
-                              "nominal": [float(v) for v in rec.nominal],
-                              "level": self.level}, now, HANDBACK_TIMEOUT_S, Phase.NOMINAL)
+            req: Fields = {"op": "set_nominal", "joints": [float(v) for v in rec.here],
+                           "nominal": [float(v) for v in rec.nominal], "level": self.level}
+            if ep.trigger.slipping:
+                # The re-placed foot is on the ground it slipped on: walking resumes with
+                # its swing, so it steps off before bearing the body there again.
+                req["swing_first"] = list(ep.trigger.slipping)
+            return self._ask("gait", "set_nominal", req, now, HANDBACK_TIMEOUT_S,
+                             Phase.NOMINAL)
         return self._ask("gait", "resume", {"op": "resume"}, now, HANDBACK_TIMEOUT_S,
                          Phase.RESUMING)
 
