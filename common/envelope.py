@@ -15,9 +15,11 @@ A goal (18 joint angles, DESIGN §3 order) is inside the envelope when
    the previous goal of the same stream, with ``dt`` from the two commands' own ``t``
    stamps (the sender's clock, so network jitter does not shrink it), capped at
    ``dt_cap`` (a stream that paused gets no larger step than that); at the start of a
-   stream (after a hold, a new owner, start-up) the reference is the present position
-   and ``dt`` is ``dt_cap``. Nor farther than ``v_max · (t − t_j) + tolerance`` from any
-   earlier goal ``j`` of the stream, so that many small steps, each within its own
+   stream (after a hold, a new owner, start-up) the reference is the goal the servos
+   hold — the previous stream's last one, or after a hold, a torque change or start-up
+   their present position (the driver knows which) — and ``dt`` is ``dt_cap``. Nor
+   farther than ``v_max · (t − t_j) + tolerance`` from any earlier goal ``j`` of the
+   stream, so that many small steps, each within its own
    tolerance, cannot add up to more (:class:`SlewTracker`). The sender's clock is
    trusted for the rate; the servo's Moving Speed (v_max, see 4.) bounds the motion
    whatever the stamps say;

@@ -249,7 +249,7 @@ def test_slew_follows_the_commands_own_stamps() -> None:
     assert _reason(w.cmd(q2, t=t + 0.06)) == "accepted"  # the time it needs
 
 
-def test_a_new_owner_or_a_hold_starts_from_the_present_position() -> None:
+def test_a_hold_starts_the_next_stream_from_the_present_position() -> None:
     w = World()
     w.alive("gait", "stabiliser")
     w.owner("acquire", "gait")
@@ -268,6 +268,34 @@ def test_a_new_owner_or_a_hold_starts_from_the_present_position() -> None:
     w.owner("acquire", "stabiliser")
     assert _reason(w.cmd([v + 0.6 for v in Q0], "stabiliser", t=5.0)) == "slew"
     assert _reason(w.cmd([v - 0.2 for v in Q0], "stabiliser", t=5.02)) == "accepted"
+
+
+def test_a_hand_over_continues_from_the_goals_the_servos_hold() -> None:
+    """The servos lag their goals (a sagging femur, a fast swing): the new owner's first
+    goal is compared with the goals written last, not with where the legs are, so a
+    hand-over does not refuse every goal of the new owner; after a hold it is the
+    present position again."""
+    w = World()
+    w.alive("gait", "stabiliser")
+    w.owner("acquire", "stabiliser")
+    t = 1.0
+    for k in range(1, 11):  # a stream to Q0 + 0.5; the legs stay at Q0 (present)
+        t += 0.02
+        assert _reason(w.cmd([v + 0.05 * k for v in Q0], "stabiliser", t=t)) == "accepted"
+        w.p.take_pending(w.now)
+    w.owner("release", "stabiliser")
+    w.owner("acquire", "gait")
+    far = [v + 0.55 for v in Q0]  # 0.05 from the goals written, 0.55 from the present
+    assert _reason(w.cmd(far, t=5.0)) == "accepted"
+    jump = list(far)
+    jump[1] += 0.2  # a femur 0.2 rad in 20 ms
+    assert _reason(w.cmd(jump, t=5.02)) == "slew"
+    w.p.take_pending(w.now)
+    w.p.request_hold("test")
+    w.p.tick(w.now)
+    w.p.held(True)  # goals := present (Q0)
+    assert _reason(w.cmd([v + 0.6 for v in Q0], t=5.04)) == "slew"
+    assert _reason(w.cmd([v + 0.1 for v in Q0], t=5.06)) == "accepted"
 
 
 @given(st.lists(st.sampled_from(["good", "jump", "replay", "other", "coxa"]), max_size=30))

@@ -27,7 +27,8 @@ servos after the request (``""``: nobody), whether the request was granted, and 
 
 A ``servo/cmd`` is followed only if its ``source`` is the owner (else refused,
 ``not_owner``). The owner's liveliness loss clears the ownership (and holds). A new
-owner starts a new stream: its first goal is compared with the present position. A goal
+owner starts a new stream: its first goal is compared with the goals the servos hold
+(the previous stream's last one, or their present positions after a hold). A goal
 accepted from an owner and not yet written when it releases (or another service acquires)
 is dropped: after the hand-over nothing of the previous owner's reaches the bus.
 Commanders hand over explicitly: the gait releases when it is paused; the stabiliser
@@ -146,8 +147,11 @@ class DriverPolicy:
         self.commanders: set[str] = set(COMMANDERS | SUPERVISORS)
         self.last_seq: dict[str, int] = {}
         self.slew = SlewTracker(env)
-        self.stream_start = True  # the next goal is compared with the present position
+        self.stream_start = True  # the next goal is compared with the servos' goals
         self.present: list[float] | None = None
+        # The goal the servos were last given by a stream; None when a hold, a torque
+        # change, a lost port or start-up last set them (to their present positions).
+        self.commanded: list[float] | None = None
         self.servo_seen = [-math.inf] * len(self.ids)
         self.last_poll = -math.inf
         self.imu_seen = -math.inf
@@ -285,9 +289,15 @@ class DriverPolicy:
         if v is not None:
             return Refused(v.reason, v.text)
         if self.stream_start:
-            if self.present is None:
+            # A new stream continues from what the servos were told, not from where they
+            # are: a servo sagging under load (or lagging a fast swing) can sit further
+            # from its goal than one step allows, and comparing with its position would
+            # refuse every goal of the new owner. The servo's Moving Speed (v_max) still
+            # bounds how fast it closes that gap.
+            reference = self.commanded if self.commanded is not None else self.present
+            if reference is None:
                 return Refused("sensing", "no servo position read yet")
-            self.slew.restart(self.present)
+            self.slew.restart(reference)
         v = self.slew.check(position, m["t"])
         if v is not None:
             return Refused(v.reason, v.text)
@@ -340,6 +350,7 @@ class DriverPolicy:
     def on_port(self, lost: bool, now: float) -> None:
         if lost and not self.port_lost:
             self.pending = None
+            self.commanded = None  # the servos may come back from a power cycle
             self.request_hold("servo port lost")  # carried out once it is back
         self.port_lost = lost
         if not lost:
@@ -379,6 +390,7 @@ class DriverPolicy:
         """The shell carried out a hold (``written``: goals went to the bus)."""
         if written:
             self.counters.holds += 1
+        self.commanded = None  # their goals are their present positions now
         self.moved = False
         self.force_hold = False
         self.stream_start = True
@@ -392,6 +404,7 @@ class DriverPolicy:
         """The newest accepted goal, to be written now (then it counts as applied)."""
         cmd, self.pending = self.pending, None
         if cmd is not None:
+            self.commanded = list(cmd.goal)
             self.moved = True
             self.last_applied = now
             self.counters.applied += 1
