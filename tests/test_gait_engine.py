@@ -12,6 +12,7 @@ from common.model import RobotModel, load_model
 from services.gait.engine import (
     OWNER_RENEW_S,
     SENSING_GRACE_S,
+    STAND_UP_SPEED,
     STATE_STALE_S,
     VELOCITY_TIMEOUT_S,
     GaitEngine,
@@ -161,6 +162,38 @@ def test_hand_back_with_swing_first_lifts_that_leg_first() -> None:
     e.on_control({"op": "resume"}, t)
     run(e, t, DT)
     assert not e.generator.legs[3].stance
+
+
+def driver_status(owner: str = "gait", holds: int = 0, **reasons: int) -> dict:
+    return {"t": 0.0, "poll_rate": 80.0, "polls": 1, "applied": 1, "accepted": 1,
+            "rejected": 0, "refused": 0, "reasons": reasons, "holds": holds,
+            "waiting_for": [], "owner": owner, "timeouts": 0, "checksum_errors": 0,
+            "retries": 0, "silent_ids": []}
+
+
+def test_goals_the_driver_does_not_follow_stop_the_gait_and_it_rejoins_from_the_legs() -> None:
+    """The driver refused the gait's goals (slew) and held: the gait stops (it would
+    dead-reckon a walk the robot does not make), and the next goal moves the legs from
+    where they stand back onto its trajectory."""
+    e = make()
+    t = walking(e)
+    assert e.on_driver_status(driver_status(slew=2, holds=1), t) is None  # the baseline
+    assert e.on_driver_status(driver_status(owner="stabiliser", slew=9, holds=1), t) is None
+    assert e.generator.mode == "walking"
+    line = e.on_driver_status(driver_status(slew=12, holds=2), t + 1.0)
+    assert line is not None and "did not follow" in line and "slew 3" in line
+    assert "holds 1" in line
+    assert e.generator.mode == "paused" and e.tick(t + 1.0) is None
+    sagged = np.asarray(e.generator.commanded_joints, dtype=float).copy()
+    sagged[1::3] -= 0.6  # the femurs held where they sagged to
+    e.on_servo_state([float(v) for v in sagged], None, t + 1.01, t + 1.01)
+    e.on_goal({"x": 2.0, "y": 0.0}, t + 1.02)
+    _, outs = run(e, t + 1.02, 3.0)  # the servos acquired again, then walking
+    outs = [q for q in outs if q is not None]
+    assert e.generator.mode == "walking" and len(outs) > 100
+    assert np.max(np.abs(outs[0] - sagged)) <= STAND_UP_SPEED * DT + 1e-9
+    steps = np.abs(np.diff(np.array(outs), axis=0))
+    assert steps.max() < envelope.of_model(MODEL).v_max * DT  # no jump back onto it
 
 
 def test_unknown_state_pauses_until_a_new_goal_after_sensing_is_back() -> None:

@@ -86,6 +86,10 @@ STATE_STALE_S = 0.5  # no monitor state for this long (once there were some): se
 # late IMU sample at a loaded monitor) does not pause it.
 SENSING_GRACE_S = 0.05
 STAND_UP_SPEED = 0.6  # rad/s: the slowest joint speed for moving to the nominal stance
+# The driver's refusals that can only be of the owner's goals (a non-owner's are
+# not_owner first): while the gait owns the servos, a rise in these, or a hold, means
+# its goals are not followed — and its dead reckoning would walk on alone.
+DRIVER_REFUSALS = ("range", "collision", "slew", "speed")
 # The AX alarms among the monitor's servo violations (common.messages.AX_ERROR_BITS).
 _ALARM = re.compile(r"^servo\.\d+\.(overload|overheating|input_voltage)$")
 SERVOS = ("owned", "not_owned", "unconfirmed")
@@ -139,6 +143,9 @@ class GaitEngine:
         self.next_owner_request = -math.inf
         self._wanted: bool | None = None  # whether the gait wanted the servos last time
         self.stand_up: list[np.ndarray] = []
+        self.measured: np.ndarray | None = None  # the newest valid servo positions
+        self.rejoin = False  # after the driver did not follow: rejoin from `measured`
+        self._driver_counts: dict[str, int] | None = None
         self.velocity_until: float | None = None
         self.sensing: str | None = None  # why the newest state is unknown (None: known)
         self.unknown_since: float | None = None
@@ -195,6 +202,11 @@ class GaitEngine:
             v = g.set_velocity(m.get("vx", 0.0), m.get("vy", 0.0), m.get("wz", 0.0))
             self.velocity_until = now + VELOCITY_TIMEOUT_S
             result = "walking at ({:.3f}, {:.3f}, {:.3f})".format(*v)
+        if self.rejoin:
+            # The servos were held where they stood, away from the gait's last goals: it
+            # moves back onto them from there instead of jumping (the driver would refuse).
+            self.plan_stand_up(self.measured)
+            self.rejoin = False
         self.safety = None
         g.resume()  # paused by a safety stop whose cause is gone: a new goal resumes
         return result
@@ -255,6 +267,23 @@ class GaitEngine:
             g.observe_ground(m["tips"], m["rpy"], m["support"])
         return note
 
+    def on_driver_status(self, m: dict[str, Any], now: float) -> str | None:
+        """A decoded driver/status; a line worth logging, if any. Refusals of the gait's
+        goals (DRIVER_REFUSALS) or a hold while it owns the servos and moves stop it
+        (a safety stop: a new goal rejoins from the measured joints)."""
+        reasons = m.get("reasons") or {}
+        counts = {r: int(reasons.get(r, 0)) for r in DRIVER_REFUSALS}
+        counts["holds"] = int(m["holds"])
+        prev, self._driver_counts = self._driver_counts, counts
+        if prev is None or m.get("owner") != SELF or self.generator.mode == "paused":
+            return None
+        rose = {k: v - prev[k] for k, v in counts.items() if v > prev[k]}
+        if not rose:
+            return None
+        self.rejoin = True
+        what = ", ".join(f"{k} {n}" for k, n in rose.items())
+        return self._safety_stop(f"the driver did not follow the gait's goals ({what})")
+
     def on_stabiliser_ready(self, mode: str) -> None:
         """The stabiliser's ``ready`` event: ``off`` means it only observes."""
         self.stabiliser_observes_only = mode == "off"
@@ -290,6 +319,7 @@ class GaitEngine:
         watches."""
         if valid is not None and not all(valid):
             return
+        self.measured = np.asarray(position, dtype=float)
         g = self.generator
         tips = tips_in_body(self.model, np.asarray(position, dtype=float))
         walking = g.mode == "walking" and not self.stand_up

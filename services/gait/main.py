@@ -116,6 +116,11 @@ def main(argv: list[str]) -> int:
             newest[0] = m["t"]
             engine.on_servo_state(m["position"], m.get("valid"), m["t"], m["_rx"], m.get("goal"))
 
+    def on_driver_status(m: dict) -> None:
+        with lock:
+            line = engine.on_driver_status(m, m["_rx"])
+        note(line)
+
     def on_event(m: dict) -> None:
         if m["event"] == "ready":
             with lock:
@@ -147,6 +152,8 @@ def main(argv: list[str]) -> int:
                                    on_message(msg.SERVO_STATE, on_servo, rejections)),
         session.declare_subscriber(keys.stabiliser_event,
                                    on_message(msg.STABILISER_EVENT, on_event, rejections)),
+        session.declare_subscriber(keys.driver_status,
+                                   on_message(msg.DRIVER_STATUS, on_driver_status, rejections)),
         session.declare_queryable(keys.gait_control, on_control),
         session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True),
     ]
