@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from common import envelope
 from common import messages as msg
@@ -14,8 +18,10 @@ from services.gait.engine import (
     SENSING_GRACE_S,
     STAND_UP_SPEED,
     STATE_STALE_S,
+    STEP_FRACTION,
     VELOCITY_TIMEOUT_S,
     GaitEngine,
+    limit_step,
     servo_alarms,
 )
 from services.gait.generator import GaitGenerator
@@ -194,6 +200,46 @@ def test_goals_the_driver_does_not_follow_stop_the_gait_and_it_rejoins_from_the_
     assert np.max(np.abs(outs[0] - sagged)) <= STAND_UP_SPEED * DT + 1e-9
     steps = np.abs(np.diff(np.array(outs), axis=0))
     assert steps.max() < envelope.of_model(MODEL).v_max * DT  # no jump back onto it
+
+
+@given(st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18),
+       st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18), st.floats(0.001, 0.5))
+def test_limit_step_moves_toward_the_goal_by_at_most_the_step(prev: list[float],
+                                                             goal: list[float],
+                                                             step: float) -> None:
+    p, g = np.array(prev), np.array(goal)
+    out = limit_step(p, g, step)
+    assert np.all(np.abs(out - p) <= step + 1e-12)
+    near = np.abs(g - p) <= step
+    np.testing.assert_allclose(out[near], g[near], atol=1e-9)  # what fits is unchanged
+    assert np.all((out - p) * (g - p) >= 0.0)  # towards the goal
+    np.testing.assert_array_equal(limit_step(None, g, step), g)
+
+
+def test_a_jump_of_the_gait_is_spread_over_ticks_the_driver_accepts(monkeypatch) -> None:
+    """A leg whose target was out of reach (joints held) comes back in one tick: the
+    command catches up at 0.9 v_max instead of jumping past the driver's slew rule."""
+    e = make()
+    t = walking(e)
+    tick = e.generator.tick
+    jumped = {"done": False}
+
+    def jumping(dt: float):
+        out = tick(dt)
+        if not jumped["done"]:
+            jumped["done"] = True
+            joints = np.array(out.joints, dtype=float)
+            joints[13] += 0.3
+            return replace(out, joints=joints)
+        return out
+
+    monkeypatch.setattr(e.generator, "tick", jumping)
+    before = e.sent.copy()
+    _, outs = run(e, t, 0.2)
+    seq = np.array([before, *[q for q in outs if q is not None]])
+    step = STEP_FRACTION * envelope.of_model(MODEL).v_max * DT
+    assert np.max(np.abs(np.diff(seq, axis=0))) <= step + 1e-12
+    assert e.generator.mode == "walking"
 
 
 def test_unknown_state_pauses_until_a_new_goal_after_sensing_is_back() -> None:

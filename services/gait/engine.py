@@ -90,6 +90,17 @@ STAND_UP_SPEED = 0.6  # rad/s: the slowest joint speed for moving to the nominal
 # not_owner first): while the gait owns the servos, a rise in these, or a hold, means
 # its goals are not followed — and its dead reckoning would walk on alone.
 DRIVER_REFUSALS = ("range", "collision", "slew", "speed")
+# No joint steps further in one tick than this share of the driver's v_max · period (its
+# slew rule refuses more): a leg whose target was out of reach for a while (its joints
+# held) catches up over a few ticks instead of jumping.
+STEP_FRACTION = 0.9
+
+
+def limit_step(previous: np.ndarray | None, joints: np.ndarray, max_step: float) -> np.ndarray:
+    """``joints`` moved no further than ``max_step`` (rad) per joint from ``previous``."""
+    if previous is None:
+        return joints
+    return previous + np.clip(joints - previous, -max_step, max_step)
 # The AX alarms among the monitor's servo violations (common.messages.AX_ERROR_BITS).
 _ALARM = re.compile(r"^servo\.\d+\.(overload|overheating|input_voltage)$")
 SERVOS = ("owned", "not_owned", "unconfirmed")
@@ -145,6 +156,7 @@ class GaitEngine:
         self.stand_up: list[np.ndarray] = []
         self.measured: np.ndarray | None = None  # the newest valid servo positions
         self.rejoin = False  # after the driver did not follow: rejoin from `measured`
+        self.sent: np.ndarray | None = None  # the last joints commanded in this stream
         self._driver_counts: dict[str, int] | None = None
         self.velocity_until: float | None = None
         self.sensing: str | None = None  # why the newest state is unknown (None: known)
@@ -420,6 +432,7 @@ class GaitEngine:
                                          f"{STATE_STALE_S:g} s"))
         self._note(self._sensing_check(now))
         if g.mode == "paused" or self.servos != "owned":
+            self.sent = None  # the next stream starts where the servos are told to be
             return None
         if self.stand_up:
             joints = self.stand_up.pop(0)
@@ -437,6 +450,9 @@ class GaitEngine:
         if v is not None:
             self._note(self._safety_stop(f"command outside the safety envelope: {v.text}"))
             return None
+        joints = limit_step(self.sent, np.asarray(joints, dtype=float),
+                            STEP_FRACTION * self.envelope.v_max * self.period)
+        self.sent = joints
         return joints
 
     def _note(self, line: str | None) -> None:
