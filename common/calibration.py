@@ -26,17 +26,16 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common import paths
 from common.model import JOINT_NAMES, LEG_NAMES, N_JOINTS, RobotModel
 from common.protocol.ax18a import RANGE_DEG, TICKS_CENTRE, TICKS_MAX
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-HOME_ENV = "HEXAPOD_HOME"
+HOME_ENV = paths.HOME_ENV
 FORMAT_VERSION = 1
 POSES = ("zero",)  # the reference poses a calibration may be measured in (module doc)
 OFFSET_MAX_DEG = 150.0  # the AX-18A turns ±150° about its centre
@@ -90,9 +89,9 @@ def calibration_hash(cal: Calibration) -> str:
 
 
 def var_dir() -> Path:
-    """``$HEXAPOD_HOME/var`` if set, else ``var/`` of the checkout."""
-    home = os.environ.get(HOME_ENV)
-    return (Path(home) if home else REPO_ROOT) / "var"
+    """``$HEXAPOD_HOME/var`` if set, else the checkout's ``var/``, else the user's data
+    directory (:func:`common.paths.var_dir`)."""
+    return paths.var_dir()
 
 
 def default_path(robot: str) -> Path:

@@ -1,7 +1,8 @@
 """The robot model: link lengths, coxa mounts, limits, constraints, servos.
 
 Loaded from a TOML file in ``common/robots/`` (or any path) and validated at load:
-a missing or nonsensical field raises :class:`ModelError` naming the field. Values
+a missing or nonsensical field raises :class:`ModelError` naming the field, and so does
+a key the loader does not know (a typo would otherwise leave a default in force). Values
 are converted to SI (metres, radians, kilograms) here, once; the file keeps the
 thesis's mm/deg where the key says so.
 
@@ -234,7 +235,49 @@ def load_model(name_or_path: str | Path) -> RobotModel:
         raise ModelError(f"{path}: {exc}") from None
 
 
+def _known_keys() -> dict[str, frozenset[str]]:
+    """Every key a model file may have: section ("" for the top level) → keys."""
+    return {
+        "": frozenset({"name", "description", "legs", "links", "mounts", "joints", "servos",
+                       "mass", "constraints", "critical", "terrain", "sim", "safety"}),
+        "links": frozenset({"coxa_mm", "femur_mm", "tibia_mm"}),
+        "mounts": frozenset({"xyz_mm", "yaw_deg"}),
+        "joints": frozenset({"limit_deg", "nominal_tips_mm"}),
+        "servos": frozenset({"ids", "direction", "offset_deg", "model_number",
+                             "stall_torque_nm", "no_load_speed_rad_s", "compliance_slope",
+                             "compliance_margin"}),
+        "mass": frozenset({"body_g", "coxa_g", "femur_g", "tibia_g", "body_size_mm"}),
+        "constraints": frozenset({"tip_box_mm", "body_height_mm", "orientation_deg",
+                                  "min_support_margin_mm"}),
+        "critical": frozenset({"tip_margin_mm", "orientation_margin_deg",
+                               "body_height_margin_mm", "support_margin_mm"}),
+        "terrain": frozenset({"level_slope_deg", "max_slope_deg", "swing_clearance_mm"}),
+        "sim": frozenset(DEFAULT_SIM),
+        "safety": frozenset({f"{kind}_range_deg" for kind in JOINT_NAMES}
+                            | {"joint_speed_max_rad_s", "slew_dt_cap_s", "slew_tolerance_deg",
+                               "leg_clearance_mm"}),
+    }
+
+
+def check_keys(raw: dict[str, Any]) -> None:
+    """Reject keys the loader does not read, naming each with its section."""
+    known = _known_keys()
+    problems = []
+    for key in sorted(set(raw) - known[""]):
+        problems.append(f"unknown key {key!r} at the top level")
+    for section, keys in known.items():
+        table = raw.get(section) if section else None
+        if section and table is not None and not isinstance(table, dict):
+            problems.append(f"[{section}]: expected a table, got {type(table).__name__}")
+        elif isinstance(table, dict):
+            problems += [f"unknown key {k!r} in [{section}]" for k in sorted(set(table) - keys)]
+    if problems:
+        raise ModelError("; ".join(problems) + " (a typo? the keys each section may hold "
+                         "are those of common/robots/phantomx.toml)")
+
+
 def model_from_dict(raw: dict[str, Any], source: str = "") -> RobotModel:
+    check_keys(raw)
     r = _Reader(raw)
     mm = 1e-3
     deg = math.pi / 180.0

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from common.model import N_LEGS
+from common.paths import checkout_root, robot_help, var_dir
 from common.runtime import setup_logging
 from experiments import grid, legslip, report, sensitivity
 from experiments.incline import SLOPE_WALK, run_incline
@@ -39,6 +40,10 @@ from experiments.results import load_results, store_result
 from tools.launcher import REPO, SIM_PHYSICS_FLAGS, sim_physics_args
 
 log = logging.getLogger("experiment")
+EXPERIMENTS = var_dir() / "experiments"
+# `all` regenerates a checkout's docs; an installed package keeps them under var/.
+_CHECKOUT = checkout_root()
+DOCS = _CHECKOUT / "docs" if _CHECKOUT is not None else EXPERIMENTS / "all"
 
 
 def _arms(value: str) -> list[str]:
@@ -208,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     sub = p.add_subparsers(dest="what", required=True)
     ls = sub.add_parser("leg-slip", help="§9.2 leg-slip experiment (Tables 9.1, 9.2, Fig. 9.5)")
-    ls.add_argument("--robot", default="phantomx_long")
+    ls.add_argument("--robot", default="phantomx_long", help=robot_help())
     ls.add_argument("--stabiliser", choices=["on", "off", "both"], default="both")
     ls.add_argument("--events", type=int, default=None,
                     help="a randomised campaign of N events instead of the protocol")
@@ -223,28 +228,28 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fixed: the foot slides on it; free: the foot carries it away")
     ls.add_argument("--observe-cycles", type=float, default=legslip.OBSERVE_CYCLES,
                     help="gait cycles recorded after each touchdown on the plate")
-    ls.add_argument("--out", default="var/experiments/leg-slip")
+    ls.add_argument("--out", default=str(EXPERIMENTS / "leg-slip"))
     _physics_flags(ls)
     inc = sub.add_parser("incline", help="§9.2 inclination experiment (body pitch per angle)")
-    inc.add_argument("--robot", default="phantomx")
+    inc.add_argument("--robot", default="phantomx", help=robot_help())
     inc.add_argument("--slope-deg", type=float, nargs="+", default=[10.0])
     inc.add_argument("--stabiliser", choices=["on", "off", "both"], default="both")
     inc.add_argument("--distance", type=float, default=SLOPE_WALK,
                      help="m to walk from the start (the slope begins 0.2 m ahead of the feet)")
-    inc.add_argument("--out", default="var/experiments/incline")
+    inc.add_argument("--out", default=str(EXPERIMENTS / "incline"))
     _physics_flags(inc)
     te = sub.add_parser("terrain", help="slopes, rough ground and a step, once each")
-    te.add_argument("--robot", default="phantomx")
+    te.add_argument("--robot", default="phantomx", help=robot_help())
     te.add_argument("--scenes", nargs="+", default=["slope:20", "rough", "step"],
                     metavar="SCENE", help="slope:DEG (negative: down), rough, step "
                     "(default slope:20 rough step)")
     te.add_argument("--stabiliser", choices=["on", "off"], default="on")
     te.add_argument("--terrain-seed", type=int, default=1, help="the rough field's seed")
-    te.add_argument("--out", default="var/experiments/terrain")
+    te.add_argument("--out", default=str(EXPERIMENTS / "terrain"))
     _physics_flags(te)
     se = sub.add_parser("sensitivity", help="protocol + campaign over the grid of unsourced "
                         "physics, both arms (one table)")
-    se.add_argument("--robot", default="phantomx_long")
+    se.add_argument("--robot", default="phantomx_long", help=robot_help())
     se.add_argument("--stabiliser", choices=["on", "off", "both"], default="both")
     se.add_argument("--cells", nargs="+", default=None, metavar="P:O:S:M",
                     help="only these cells: plate:overload_s:slope:payload_kg, each a grid "
@@ -266,13 +271,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "otherwise)")
     se.add_argument("--force", action="store_true",
                     help="re-run cells already finished with the same settings")
-    se.add_argument("--out", default="var/experiments/sensitivity")
+    se.add_argument("--out", default=str(EXPERIMENTS / "sensitivity"))
     al = sub.add_parser("all", help="every table and figure into docs/results/, docs/RESULTS.md")
     al.add_argument("--quick", action="store_true", help="a short run (labelled as such)")
     al.add_argument("--report-only", action="store_true",
                     help="only rewrite the reports from the results already there")
-    al.add_argument("--out", default=str(REPO / "docs" / "results"))
-    al.add_argument("--results-md", default=str(REPO / "docs" / "RESULTS.md"))
+    al.add_argument("--out", default=str(DOCS / "results"))
+    al.add_argument("--results-md", default=str(DOCS / "RESULTS.md"))
     return p
 
 

@@ -58,6 +58,28 @@ def test_unknown_robot() -> None:
         load_model("nope")
 
 
+@pytest.mark.parametrize(
+    "section, key",
+    [("", "colour"), ("servos", "offsets_deg"), ("sim", "floor_frction"),
+     ("safety", "joint_speed_max"), ("terrain", "max_slope")],
+)
+def test_unknown_key_is_named_with_its_section(section: str, key: str) -> None:
+    raw = copy.deepcopy(_raw())
+    (raw[section] if section else raw)[key] = 1.0
+    where = f"in \\[{section}\\]" if section else "at the top level"
+    with pytest.raises(ModelError, match=f"unknown key '{key}' {where}"):
+        model_from_dict(raw)
+
+
+def test_every_shipped_model_has_only_known_keys() -> None:
+    from common.model import ROBOTS_DIR, available_robots, check_keys
+
+    assert available_robots()
+    for name in available_robots():
+        check_keys(tomllib.loads((ROBOTS_DIR / f"{name}.toml").read_text()))
+        load_model(name)
+
+
 def test_hashes_differ_between_platforms() -> None:
     a, b = load_model("phantomx"), load_model("phantomx_long")
     assert a.geometry_hash() != b.geometry_hash()

@@ -187,6 +187,7 @@ def test_the_sinks_asked_for(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(telemetry_main.sys, "platform", "linux")
     for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
         monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HEXAPOD_HOME", str(tmp_path / "home"))
     out, where = sinks(parser().parse_args(["--live"]), ROBOT, log)
     assert [type(s) for s in out] == [rr.FileSink]
-    assert where[0].startswith(f"var/recordings/{ROBOT}-")
+    assert where[0].startswith(str(tmp_path / "home" / "var" / "recordings" / f"{ROBOT}-"))

@@ -37,7 +37,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def usage() -> str:
-    lines = ["usage: hexapod COMMAND [options]   (hexapod COMMAND --help for its options)", ""]
+    lines = ["usage: hexapod COMMAND [options]   (hexapod COMMAND --help for its options)",
+             "       hexapod --version", ""]
     width = max(len(c) for c in COMMANDS)
     for name, (_mod, text) in COMMANDS.items():
         lines.append(f"  {name:<{width}}  {text}")
@@ -48,6 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if not args or args[0] in ("-h", "--help", "help"):
         print(usage())
+        return 0
+    if args[0] in ("-V", "--version"):
+        from common.paths import version
+
+        print(f"hexapod {version()}")
         return 0
     name, rest = args[0], args[1:]
     if name not in COMMANDS:

@@ -40,6 +40,7 @@ from pathlib import Path
 from common.keys import is_name
 from common.messages import SCENES
 from common.model import ModelError, load_model
+from common.paths import is_checkout, robot_help, var_dir
 from common.runtime import DEFAULT_CONNECT, PARENT_PID_ENV, setup_logging
 
 REPO = Path(__file__).resolve().parents[1]
@@ -98,7 +99,7 @@ class Running:
 
 
 def run_dir() -> Path:
-    d = Path(os.environ.get("HEXAPOD_RUN_DIR", REPO / "var" / "run"))
+    d = Path(os.environ.get("HEXAPOD_RUN_DIR", var_dir() / "run"))
     d.mkdir(parents=True, exist_ok=True)
     return d
 
@@ -248,7 +249,9 @@ class System:
         popen = subprocess.Popen(
             [sys.executable, "-m", "tools.cli", spec.name, *spec.args],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-            cwd=str(REPO), start_new_session=True,
+            # A checkout's code runs from its root (`-m` finds it there); an installed
+            # package's from the caller's folder, where relative paths were meant.
+            cwd=str(REPO) if is_checkout(REPO) else None, start_new_session=True,
         )
         r = Running(spec, popen)
         threading.Thread(target=self._pump, args=(r,), daemon=True).start()
@@ -315,7 +318,7 @@ def main(argv: list[str]) -> int:
                    help="the robot's name in the keys (hexapod/NAME/...), and its model "
                    "unless --model (default %(default)s)")
     p.add_argument("--model", default=None, metavar="M",
-                   help="the robot model (common/robots/M.toml or a file; default: --robot)")
+                   help=f"{robot_help('the robot model')} (default: --robot)")
     p.add_argument("--scene", default="flat", choices=list(SCENES))
     p.add_argument("--slope-deg", type=float, default=0.0)
     where = p.add_mutually_exclusive_group()
@@ -326,7 +329,8 @@ def main(argv: list[str]) -> int:
                        "for a second robot under its own --robot name")
     p.add_argument("--stabiliser", choices=["on", "off"], default="on")
     tel = p.add_argument_group("telemetry (rerun)")
-    tel.add_argument("--record", default="var/recordings/{robot}.rrd", metavar="FILE",
+    tel.add_argument("--record", default=str(var_dir() / "recordings" / "{robot}.rrd"),
+                     metavar="FILE",
                      help="write the telemetry to this .rrd (default %(default)s)")
     tel.add_argument("--live", action="store_true",
                      help="also open a rerun viewer (records only when there is no display)")

@@ -712,16 +712,15 @@ def _ompl_version() -> str:
 
 # --- storage ---------------------------------------------------------------------------
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
 def default_tree_path(robot: str) -> Path:
     """Where ``hexapod trees build`` writes and the stabiliser looks: ``$HEXAPOD_DATA/
-    trees/{robot}.npz``, or ``var/trees/{robot}.npz`` under the repository."""
+    trees/{robot}.npz``, else ``trees/{robot}.npz`` under ``var/`` (common/paths.py)."""
     import os
 
+    from common.paths import var_dir
+
     base = os.environ.get("HEXAPOD_DATA")
-    root = Path(base) if base else REPO_ROOT / "var"
+    root = Path(base) if base else var_dir()
     return root / "trees" / f"{robot}.npz"
 
 

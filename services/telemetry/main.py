@@ -31,6 +31,7 @@ import rerun as rr
 
 from common.keys import Keys
 from common.model import load_model
+from common.paths import var_dir
 from common.runtime import instance_name, model_arg, service_parser, setup_logging, stop_event
 from common.session import close_quietly, open_session
 from common.wire import Rejections, on_message
@@ -92,7 +93,7 @@ def sinks(args: argparse.Namespace, robot: str, log: Any) -> tuple[list[Any], li
         where.append(args.viewer)
     path = args.record
     if path is None and not out:  # no viewer asked for, or none to be had
-        path = Path("var/recordings") / f"{robot}-{time.strftime('%Y%m%d-%H%M%S')}.rrd"
+        path = var_dir() / "recordings" / f"{robot}-{time.strftime('%Y%m%d-%H%M%S')}.rrd"
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         out.append(rr.FileSink(str(path)))
