@@ -49,8 +49,11 @@ def test_segment_distance_is_the_closest_sampled_distance(p1, q1, p2, q2) -> Non
     b = np.asarray(p2) + s * (np.asarray(q2) - np.asarray(p2))
     sampled = float(np.min(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)))
     step = max(math.dist(p1, q1), math.dist(p2, q2)) / 100
-    assert d <= sampled + 1e-9
-    assert d >= sampled - step - 1e-9
+    # 1e-7: the closed form's rounding on nearly parallel segments (b² ≈ a·e cancels,
+    # leaving ≈ √ε of the lengths: 3.3e-9 over 20 000 random such pairs, 7.4e-9 in a
+    # case Hypothesis found); nothing at the collision guard's millimetre scale.
+    assert d <= sampled + 1e-7
+    assert d >= sampled - step - 1e-7
 
 
 def test_segment_distance_cases() -> None:
