@@ -202,6 +202,16 @@ def test_goals_the_driver_does_not_follow_stop_the_gait_and_it_rejoins_from_the_
     assert steps.max() < envelope.of_model(MODEL).v_max * DT  # no jump back onto it
 
 
+def test_a_hold_for_lost_sensing_is_reported_as_lost_sensing() -> None:
+    e = make()
+    t = walking(e)
+    e.on_driver_status(driver_status(), t)
+    held = {**driver_status(holds=1), "sensing": "IMU silent for 0.12 s"}
+    line = e.on_driver_status(held, t + 1.0)
+    assert line is not None and line.startswith("sensing lost: IMU silent")
+    assert e.generator.mode == "paused"
+
+
 @given(st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18),
        st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18), st.floats(0.001, 0.5))
 def test_limit_step_moves_toward_the_goal_by_at_most_the_step(prev: list[float],

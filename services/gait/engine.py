@@ -293,6 +293,11 @@ class GaitEngine:
         if not rose:
             return None
         self.rejoin = True
+        if m.get("sensing"):  # the driver held because sensing is lost: say that
+            return self._safety_stop(f"sensing lost: {m['sensing']} (the driver holds)")
+        if m.get("waiting_for"):
+            return self._safety_stop("the driver holds: waiting for "
+                                     + ", ".join(m["waiting_for"]))
         what = ", ".join(f"{k} {n}" for k, n in rose.items())
         return self._safety_stop(f"the driver did not follow the gait's goals ({what})")
 
