@@ -178,7 +178,7 @@ def driver_status(owner: str = "gait", holds: int = 0, **reasons: int) -> dict:
 
 
 def test_goals_the_driver_does_not_follow_stop_the_gait_and_it_rejoins_from_the_legs() -> None:
-    """The driver refused the gait's goals (slew) and held: the gait stops (it would
+    """The driver refused the gait's goals (slew), and held: the gait stops (it would
     dead-reckon a walk the robot does not make), and the next goal moves the legs from
     where they stand back onto its trajectory."""
     e = make()
@@ -188,7 +188,6 @@ def test_goals_the_driver_does_not_follow_stop_the_gait_and_it_rejoins_from_the_
     assert e.generator.mode == "walking"
     line = e.on_driver_status(driver_status(slew=12, holds=2), t + 1.0)
     assert line is not None and "did not follow" in line and "slew 3" in line
-    assert "holds 1" in line
     assert e.generator.mode == "paused" and e.tick(t + 1.0) is None
     sagged = np.asarray(e.generator.commanded_joints, dtype=float).copy()
     sagged[1::3] -= 0.6  # the femurs held where they sagged to
@@ -202,14 +201,15 @@ def test_goals_the_driver_does_not_follow_stop_the_gait_and_it_rejoins_from_the_
     assert steps.max() < envelope.of_model(MODEL).v_max * DT  # no jump back onto it
 
 
-def test_a_hold_for_lost_sensing_is_reported_as_lost_sensing() -> None:
+def test_a_hold_alone_is_left_to_the_gait_s_own_rules() -> None:
+    """A hold has a cause the gait sees itself (lost sensing, a lost service): the
+    driver's status does not stop it a second time with another reason."""
     e = make()
     t = walking(e)
     e.on_driver_status(driver_status(), t)
     held = {**driver_status(holds=1), "sensing": "IMU silent for 0.12 s"}
-    line = e.on_driver_status(held, t + 1.0)
-    assert line is not None and line.startswith("sensing lost: IMU silent")
-    assert e.generator.mode == "paused"
+    assert e.on_driver_status(held, t + 1.0) is None
+    assert e.generator.mode == "walking"
 
 
 @given(st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18),

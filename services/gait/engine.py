@@ -87,8 +87,10 @@ STATE_STALE_S = 0.5  # no monitor state for this long (once there were some): se
 SENSING_GRACE_S = 0.05
 STAND_UP_SPEED = 0.6  # rad/s: the slowest joint speed for moving to the nominal stance
 # The driver's refusals that can only be of the owner's goals (a non-owner's are
-# not_owner first): while the gait owns the servos, a rise in these, or a hold, means
-# its goals are not followed — and its dead reckoning would walk on alone.
+# not_owner first): while the gait owns the servos, a rise in these means its goals are
+# not followed — and its dead reckoning would walk on alone. (Holds are not counted:
+# each has a cause the gait sees itself — lost sensing, a lost service, or these
+# refusals, after which the driver's watchdog holds.)
 DRIVER_REFUSALS = ("range", "collision", "slew", "speed")
 # No joint steps further in one tick than this share of the driver's v_max · period (its
 # slew rule refuses more): a leg whose target was out of reach for a while (its joints
@@ -281,11 +283,11 @@ class GaitEngine:
 
     def on_driver_status(self, m: dict[str, Any], now: float) -> str | None:
         """A decoded driver/status; a line worth logging, if any. Refusals of the gait's
-        goals (DRIVER_REFUSALS) or a hold while it owns the servos and moves stop it
-        (a safety stop: a new goal rejoins from the measured joints)."""
+        goals (DRIVER_REFUSALS) while it owns the servos and moves stop it (a safety
+        stop: a new goal rejoins from the measured joints, where the driver's watchdog
+        held them)."""
         reasons = m.get("reasons") or {}
         counts = {r: int(reasons.get(r, 0)) for r in DRIVER_REFUSALS}
-        counts["holds"] = int(m["holds"])
         prev, self._driver_counts = self._driver_counts, counts
         if prev is None or m.get("owner") != SELF or self.generator.mode == "paused":
             return None
@@ -293,11 +295,6 @@ class GaitEngine:
         if not rose:
             return None
         self.rejoin = True
-        if m.get("sensing"):  # the driver held because sensing is lost: say that
-            return self._safety_stop(f"sensing lost: {m['sensing']} (the driver holds)")
-        if m.get("waiting_for"):
-            return self._safety_stop("the driver holds: waiting for "
-                                     + ", ".join(m["waiting_for"]))
         what = ", ".join(f"{k} {n}" for k, n in rose.items())
         return self._safety_stop(f"the driver did not follow the gait's goals ({what})")
 
