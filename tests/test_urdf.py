@@ -82,7 +82,10 @@ def test_every_link_frame_is_its_dh_frame(q: list[float]) -> None:
                 c, s = math.cos(q[3 * leg + k]), math.sin(q[3 * leg + k])
                 rz = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
                 got = got @ np.linalg.inv(rz)
-            assert np.abs(got - frames[k]).max() < 1e-9, (name, link)
+            # 1e-8: the URDF's numbers are written to 12 significant digits and chained
+            # through three links (a Hypothesis case reached 1.0e-9); the FK match the
+            # file promises is 1e-6 m.
+            assert np.abs(got - frames[k]).max() < 1e-8, (name, link)
 
 
 def test_the_command_writes_a_file_and_refuses_an_unknown_robot(
