@@ -12,11 +12,9 @@ import numpy as np
 
 from common.rotations import quat_to_rpy
 from experiments import gaitinfo, scoring
-from experiments.rig import GaitConfig, Rig, now, wait_for
+from experiments.rig import GaitConfig, Rig, now, walk_until_stalled
 
 SLOPE_WALK = 2.0  # m the incline run walks (from flat ground onto the slope)
-STALL_S = 20.0  # s without STALL_DX of progress ends an incline run ("stalled")
-STALL_DX = 0.05  # m
 SERIES_HZ = 25.0
 
 
@@ -34,21 +32,9 @@ def run_incline(robot: str, stabiliser: str, angle: float, out: Path,
         rig.walk(distance)
         tm = rig.timing(min_cycles=2.0)  # a whole steady cycle: the commanded stride
         # Until the gait idles at the goal, the time-out (3× the measured walking time), or
-        # no progress for STALL_S (e.g. recoveries that keep the gait from advancing).
+        # no progress for rig.STALL_S (e.g. recoveries that keep the gait from advancing).
         budget = 20.0 + 3.0 * distance / max(tm.speed, 0.02)
-        progress = [(now(), 0.0)]
-
-        def done() -> bool:
-            last = r.latest_truth()
-            x = last[1]["position"][0] if last is not None else 0.0
-            if x > progress[-1][1] + STALL_DX:
-                progress.append((now(), x))
-            return (r.mode() == "idle" and now() - t_start > 2.0) or \
-                now() - progress[-1][0] > STALL_S
-
-        wait_for(done, budget - (now() - t_start), poll=0.1)
-        t_end = now()
-        stalled = t_end - progress[-1][0] > STALL_S
+        t_end, stalled = walk_until_stalled(r, t_start, budget - (now() - t_start))
         win = r.window(t_start, t_end)
     tr = [(t, m) for t, m in win["truth"]]
     t = np.array([x[0] for x in tr]) - t_start

@@ -64,6 +64,31 @@ def wait_for(cond: Callable[[], bool], timeout: float, poll: float = 0.02) -> bo
     return bool(cond())
 
 
+# A walk that makes no STALL_DX of progress (truth x) in STALL_S has stalled (e.g.
+# recoveries that keep the gait from advancing).
+STALL_S = 20.0
+STALL_DX = 0.05  # m
+
+
+def walk_until_stalled(r: Any, t_start: float, timeout: float) -> tuple[float, bool]:
+    """Wait until the gait is idle again (after 2 s), or no progress for STALL_S, or
+    ``timeout``; (the end time, whether it stalled). ``r``: a Recorder
+    (``latest_truth``, ``mode``)."""
+    progress = [(now(), 0.0)]
+
+    def done() -> bool:
+        last = r.latest_truth()
+        x = last[1]["position"][0] if last is not None else 0.0
+        if x > progress[-1][1] + STALL_DX:
+            progress.append((now(), x))
+        return (r.mode() == "idle" and now() - t_start > 2.0) or \
+            now() - progress[-1][0] > STALL_S
+
+    wait_for(done, timeout, poll=0.1)
+    t_end = now()
+    return t_end, t_end - progress[-1][0] > STALL_S
+
+
 @dataclass(frozen=True)
 class GaitConfig:
     """How the gait service is started: a gait and, optionally, its stride (m) and cycle

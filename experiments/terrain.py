@@ -6,7 +6,7 @@ and off it again); ``rough`` — a seeded height field within ±3 cm; ``step`` �
 1 m of plateau, 3 cm down. The gait walks with terrain-aware footholds from the start
 (``--level-footholds``: the least-tilt rule and touchdown sensing; a stabiliser would
 turn them on at its first hand-over anyway) straight ahead for the scene's distance, or
-until it stalls (no STALL_DX of progress in STALL_S).
+until it stalls (no rig.STALL_DX of progress in rig.STALL_S).
 
 Per run, from ``sim/truth`` (W) and the monitor's states: distance reached (x of the
 body), time, |pitch| and |roll| max and σ about zero (§9.3) — over the whole walk and,
@@ -31,13 +31,11 @@ from common.model import load_model
 from common.rotations import quat_to_rpy
 from experiments import scoring
 from experiments.results import write_json
-from experiments.rig import GaitConfig, Rig, now, wait_for
+from experiments.rig import GaitConfig, Rig, now, walk_until_stalled
 
 SLOPE_RUN = 1.2  # m of incline (horizontal) in the slope scenes, then flat again
 SLOPE_WINDOW = 1.0  # m past the start of the incline the slope's own figures cover
 DISTANCES = {"slope": 2.6, "rough": 2.3, "step": 2.3}  # m walked from the origin
-STALL_S = 20.0
-STALL_DX = 0.05
 DEFAULT_SCENES = ("slope:5", "slope:10", "slope:15", "slope:20", "slope:25", "slope:-20",
                   "rough", "step")
 
@@ -139,20 +137,7 @@ def run_terrain(robot: str, stabiliser: str, scene_spec: str, out: Path,
         r = rig.r
         t_start = now()
         rig.walk(dist)
-        progress = [(now(), 0.0)]
-
-        def done() -> bool:
-            last = r.latest_truth()
-            x = last[1]["position"][0] if last is not None else 0.0
-            if x > progress[-1][1] + STALL_DX:
-                progress.append((now(), x))
-            return (r.mode() == "idle" and now() - t_start > 2.0) or \
-                now() - progress[-1][0] > STALL_S
-
-        budget = 30.0 + 4.0 * dist / 0.05
-        wait_for(done, budget, poll=0.1)
-        t_end = now()
-        stalled = t_end - progress[-1][0] > STALL_S
+        t_end, stalled = walk_until_stalled(r, t_start, 30.0 + 4.0 * dist / 0.05)
         win = r.window(t_start, t_end)
         physics = dict(st.get("physics") or {})
     res = score_walk(win["truth"], win["states"], win["events"],
