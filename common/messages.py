@@ -467,6 +467,10 @@ SERVO_OWNER_REPLY = Schema(
         "owner": (f_str(maxlen=64), REQ),  # "" when nobody owns the servos
         "granted": (F_BOOL, REQ),
         "reason": (f_str(maxlen=512), REQ),
+        # A granted acquire: the goals the servos hold and their present positions
+        # (rad), so the new writer continues from the load they carry.
+        "goal": (f_floats(N_JOINTS, -ANGLE, ANGLE), OPT),
+        "position": (f_floats(N_JOINTS, -ANGLE, ANGLE), OPT),
     },
 )
 

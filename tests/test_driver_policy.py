@@ -284,7 +284,10 @@ def test_a_hand_over_continues_from_the_goals_the_servos_hold() -> None:
         assert _reason(w.cmd([v + 0.05 * k for v in Q0], "stabiliser", t=t)) == "accepted"
         w.p.take_pending(w.now)
     w.owner("release", "stabiliser")
-    w.owner("acquire", "gait")
+    rep = w.owner("acquire", "gait")
+    # the new writer is told what the servos hold and where they are (the load carried)
+    assert rep["goal"] == pytest.approx([v + 0.5 for v in Q0])
+    assert rep["position"] == pytest.approx(Q0)
     far = [v + 0.55 for v in Q0]  # 0.05 from the goals written, 0.55 from the present
     assert _reason(w.cmd(far, t=5.0)) == "accepted"
     jump = list(far)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from common import envelope
 from common import messages as msg
+from common.compliance import RAMP_S
 from common.kinematics import nominal_joints
 from common.model import RobotModel, load_model
 from services.gait.engine import (
@@ -168,6 +169,32 @@ def test_hand_back_with_swing_first_lifts_that_leg_first() -> None:
     e.on_control({"op": "resume"}, t)
     run(e, t, DT)
     assert not e.generator.legs[3].stance
+
+
+def test_after_a_hand_back_the_gait_keeps_the_load_the_servos_carry_until_lift_off() -> None:
+    """The stabiliser handed back with its servos 0.05 rad off their goals (the
+    compliance carrying the body): the gait's first goals are the ones held, not the
+    joints it wants (the body would drop), and each leg lets go of it as it lifts."""
+    e = make()
+    t = walking(e)
+    e.on_control({"op": "pause", "owner": "stabiliser"}, t)
+    q = np.asarray(nominal_joints(MODEL), dtype=float)
+    load = np.tile([0.0, 0.05, -0.05], 6)
+    e.on_servo_state([float(v) for v in q], None, t, t, goal=[float(v) for v in q + load])
+    e.on_control({"op": "set_nominal", "joints": [float(v) for v in q],
+                  "nominal": [float(v) for v in q]}, t)
+    e.on_control({"op": "resume"}, t)
+    _, outs = run(e, t, DT)
+    first = np.asarray(outs[0]).reshape(6, 3) - np.asarray(e.generator.commanded_joints
+                                                           ).reshape(6, 3)
+    stance = e.generator.stance
+    assert 0 < stance.sum() < 6  # walking resumed: one tripod lifts, the other carries
+    np.testing.assert_allclose(first[stance], load.reshape(6, 3)[stance], atol=1e-9)
+    # the lifting legs let go over RAMP_S (one tick of it here)
+    np.testing.assert_allclose(first[~stance], (1 - DT / RAMP_S) * load.reshape(6, 3)[~stance],
+                               atol=1e-9)
+    _, outs = run(e, t + DT, 4.0)  # two cycles: every leg has lifted off since
+    assert not np.any(e.carried.applied())
 
 
 def driver_status(owner: str = "gait", holds: int = 0, **reasons: int) -> dict:

@@ -246,6 +246,29 @@ def test_a_recovery_pauses_acquires_streams_and_hands_back_in_order() -> None:
     assert w.ops()[-1] == "resume"
 
 
+def test_the_stream_keeps_the_load_the_servos_carry_on_the_legs_it_keeps_down() -> None:
+    """The acquire reply says the servos hold goals 0.05 rad off where they stand (the
+    compliance carrying the body): the stream keeps that offset on the support legs, so
+    its first goal is the one already held and the body does not drop; the slipping leg
+    (lifted by the recovery) and a leg in the air carry none."""
+    w = World()
+    load = np.zeros((6, 3))
+    load[:, 1], load[:, 2] = 0.05, -0.04  # femurs and tibiae sag under the body
+    load[4] = 0.0  # rear_left is in the air: no load
+    w.state(violations=("slip.front_right",), support=(True,) * 4 + (False, True))
+    w.pause_ok()
+    w.answer("acquire", {"owner": "stabiliser", "granted": True, "reason": "granted",
+                         "goal": [float(v) for v in Q0 + load.reshape(18)],
+                         "position": [float(v) for v in Q0]})
+    w.advance(0.3)
+    first = np.asarray(w.commands[0].position).reshape(6, 3)
+    expect = Q0.reshape(6, 3) + load
+    expect[1] = Q0.reshape(6, 3)[1]  # the slipping leg: lifted, no load kept
+    np.testing.assert_allclose(first, expect, atol=1e-12)
+    last = np.asarray(w.commands[-1].position).reshape(6, 3)
+    np.testing.assert_allclose(last[0] - first[0], 0.01, atol=1e-12)  # the plan, plus it
+
+
 def test_without_a_gait_it_acquires_at_once_and_hands_back_without_resuming() -> None:
     w = World(alive=("driver", "monitor"))
     w.state()
@@ -269,6 +292,26 @@ def test_acquire_is_retried_while_the_gait_releases() -> None:
         w.advance(pol.ACQUIRE_RETRY_S)
     w.acquire_ok()
     assert w.commands and w.ops().count("acquire") == 4
+
+
+def test_a_gait_not_seen_yet_that_owns_the_servos_is_paused_first() -> None:
+    """The first critical state came before the gait's liveliness: the stabiliser asks
+    for the servos at once, the driver says the gait owns them, and the gait is paused
+    before anything moves."""
+    w = World(alive=("driver", "monitor"))
+    w.state(violations=("roll",))
+    assert w.ops() == ["acquire"]
+    w.answer("acquire", REFUSED)
+    assert w.ops() == ["acquire", "pause"] and not w.commands
+    w.pause_ok()
+    w.acquire_ok()
+    assert w.commands and w.names()[-1] == "executing"
+    w.advance(0.3)
+    w.state(cls="stable", seq=8)
+    w.release_ok()
+    w.answer("set_nominal", {"mode": "paused"})
+    w.answer("resume", {"mode": "idle"})  # and handed back to it
+    assert w.ops()[-3:] == ["release", "set_nominal", "resume"]
 
 
 def test_a_stale_critical_state_is_not_acted_on() -> None:

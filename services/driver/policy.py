@@ -236,7 +236,13 @@ class DriverPolicy:
         self.commanders.add(owner)
         self.stream_start = True  # a new stream: compared with where the legs are
         self._drop_pending_of_others(owner)
-        return self._reply(True, f"granted to {owner!r}")
+        rep = self._reply(True, f"granted to {owner!r}")
+        # What the new writer continues from: the goals the servos hold and where they
+        # are (goal − position is the load they carry through the compliance).
+        goal = self.commanded if self.commanded is not None else self.present
+        if goal is not None and self.present is not None:
+            rep.update(goal=list(goal), position=list(self.present))
+        return rep
 
     def _drop_pending_of_others(self, owner: str) -> None:
         if self.pending is not None and self.pending.source != owner:

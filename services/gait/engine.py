@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from common import envelope, roles
+from common import compliance, envelope, roles
 from common import messages as msg
 from common.kinematics import ik_body, tips_in_body
 from common.model import RobotModel
@@ -157,6 +157,10 @@ class GaitEngine:
         self._wanted: bool | None = None  # whether the gait wanted the servos last time
         self.stand_up: list[np.ndarray] = []
         self.measured: np.ndarray | None = None  # the newest valid servo positions
+        self.goal_held: np.ndarray | None = None  # the goals the driver last wrote
+        # the load the servos carried at a hand-over (common/compliance.py)
+        self.carried = compliance.CarriedLoad(
+            compliance.full_error(model.servos.compliance_margin))
         self.rejoin = False  # after the driver did not follow: rejoin from `measured`
         self.sent: np.ndarray | None = None  # the last joints commanded in this stream
         self._driver_counts: dict[str, int] | None = None
@@ -234,6 +238,7 @@ class GaitEngine:
         if op == "pause":
             self.owner = m.get("owner") or "unknown"
             g.pause()
+            self.sent = None  # the stream ends here; the next one starts from the servos
         elif op == "resume":
             self.owner = None
             if self.safety is not None and self.blocked() is None:
@@ -334,6 +339,7 @@ class GaitEngine:
         if valid is not None and not all(valid):
             return
         self.measured = np.asarray(position, dtype=float)
+        self.goal_held = None if goal is None else np.asarray(goal, dtype=float)
         g = self.generator
         tips = tips_in_body(self.model, np.asarray(position, dtype=float))
         walking = g.mode == "walking" and not self.stand_up
@@ -436,8 +442,11 @@ class GaitEngine:
         if g.mode == "paused" or self.servos != "owned":
             self.sent = None  # the next stream starts where the servos are told to be
             return None
+        if self.sent is None:  # a new stream: from the load the servos carry now
+            self.carried.start_from(self.goal_held, self.measured, g.stance)
         if self.stand_up:
-            joints = self.stand_up.pop(0)
+            joints = self.carried.command(self.stand_up.pop(0), np.ones(6, dtype=bool),
+                                      self.period)
             # from wherever the robot stood: the whole envelope
             v = envelope.check_pose(self.envelope, [float(q) for q in joints])
         else:
@@ -445,7 +454,7 @@ class GaitEngine:
             out = g.tick(self.period)
             self.odometry.on_commanded(out.stance, now)
             g.odometry = self.odometry.corrected(before, g.odometry, now, g.mode == "walking")
-            joints = out.joints
+            joints = self.carried.command(out.joints, out.stance, self.period)
             # inside the tip boxes the legs cannot meet (the fuzz tests check it): the
             # ranges are enough here, and cost the tick little
             v = envelope.check_ranges(self.envelope, [float(q) for q in joints])

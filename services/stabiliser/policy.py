@@ -63,7 +63,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common import envelope
+from common import compliance, envelope
 from common.model import LEG_NAMES, RobotModel
 from services.stabiliser.plans import Recovery
 
@@ -238,6 +238,9 @@ class Episode:
     replaced: bool = False
     placed: list[int] = field(default_factory=list)
     outcome: str = ""  # "recovered" or the settle failure, for the log
+    # the acquire reply's goals the servos hold and their positions (common/compliance)
+    held: tuple[np.ndarray, np.ndarray] | None = None
+    carried: np.ndarray = field(default_factory=lambda: np.zeros(18))
 
 
 class StabiliserPolicy:
@@ -250,6 +253,7 @@ class StabiliserPolicy:
         self.level = level  # set_nominal with footholds on the observed ground
         self.rate = rate
         self.env = envelope.of_model(model)
+        self.load_bound = compliance.full_error(model.servos.compliance_margin)
         self.alive: set[str] = set()
         self.phase = Phase.IDLE
         self.ep: Episode | None = None
@@ -500,12 +504,22 @@ class StabiliserPolicy:
         ep = self.ep
         assert ep is not None
         if not reply["granted"]:
+            if reply.get("owner") == "gait" and not ep.gait:
+                # A gait this stabiliser had not seen yet (its liveliness can arrive after
+                # the first state): it owns the servos, so it is paused first.
+                ep.gait = True
+                self.alive.add("gait")  # the driver watches its liveliness
+                return self._ask("gait", "pause", {"op": "pause"}, now, PAUSE_TIMEOUT_S,
+                                 Phase.PAUSING)
             if now < ep.acquire_until:
                 ep.retry_at = now + ACQUIRE_RETRY_S  # the gait may not have released yet
                 return []
             return self._fail("acquire", f"not granted: {reply['reason']}", now)
         ep.owned = True
         ep.acquired_t = now
+        if reply.get("goal") is not None and reply.get("position") is not None:
+            ep.held = (np.asarray(reply["goal"], dtype=float),
+                       np.asarray(reply["position"], dtype=float))
         self.phase = Phase.READY
         self.deadline = now + PLAN_WAIT_S
         if ep.rec is not None and ep.rec.samples is not None:
@@ -516,6 +530,8 @@ class StabiliserPolicy:
         ep = self.ep
         assert ep is not None and ep.owned
         ep.samples, ep.sent, ep.t0 = samples, 0, now
+        if ep.held is not None:
+            ep.carried = self.carried_load(ep)
         self.phase = Phase.STREAMING
         self.deadline = math.inf
         return self._stream(now)
@@ -531,7 +547,7 @@ class StabiliserPolicy:
         due = min(n - 1, int(math.floor((now - ep.t0) * self.rate + 1e-9)))
         out: list[Action] = []
         if due >= ep.sent:
-            q = [float(v) for v in ep.samples[due]]
+            q = [float(v) for v in ep.samples[due] + ep.carried]
             bad = envelope.check_pose(self.env, q)
             if bad is not None:
                 return self._fail("stream", f"a recovery sample leaves the safety envelope: "
@@ -545,6 +561,21 @@ class StabiliserPolicy:
         if ep.sent >= n:
             out += self._stream_done(now)
         return out
+
+    def carried_load(self, ep: Episode) -> np.ndarray:
+        """(18,): the load the servos carry through their compliance on the support legs
+        the recovery keeps down (goal − position at the acquire): kept in every sample,
+        so the stream starts at the goals already held and the body does not drop when
+        the stabiliser takes over (common/compliance.py). The legs it lifts or puts down,
+        slipping or lost, carry none."""
+        assert ep.held is not None
+        keep = np.asarray(ep.state["support"], dtype=bool).copy()
+        moved = set(ep.trigger.slipping) | set(ep.trigger.lost)
+        if ep.rec is not None:
+            moved |= set(ep.rec.placed)
+        keep[sorted(moved)] = False
+        goal, position = ep.held
+        return compliance.carried(goal, position, keep, self.load_bound).reshape(18)
 
     def _stream_done(self, now: float) -> list[Action]:
         ep = self.ep
@@ -620,7 +651,7 @@ class StabiliserPolicy:
             self.ep = Episode(state=state, rx=now,
                               trigger=analyse(self.model, state["violations"]),
                               first_rx=ep.first_rx, attempt=ep.attempt + 1, gait=ep.gait,
-                              paused_t=now, acquired_t=now, owned=True)
+                              paused_t=now, acquired_t=now, owned=True, held=ep.held)
             self.phase = Phase.READY
             self.deadline = now + PLAN_WAIT_S
             return [Log("warning", f"not stable within {settle:.1f} s of the last command: "

@@ -1,0 +1,70 @@
+"""The load carried through the AX compliance at a hand-over (common/compliance.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from common import compliance
+from common.protocol.ax18a import RAD_PER_TICK
+
+DT = 0.02
+BOUND = compliance.full_error(1)
+SAG = np.tile([0.0, 0.08, -0.06], 6)  # how far the load holds each joint off its goal
+
+
+def test_the_bound_is_the_compliance_ramp_at_the_ax_default_slope() -> None:
+    assert BOUND == (1 + 32) * RAD_PER_TICK
+    assert compliance.full_error(0, slope=64) == 64 * RAD_PER_TICK  # a softer servo
+
+
+def test_carried_is_goal_minus_position_on_the_loaded_legs_clipped() -> None:
+    position = np.zeros(18)
+    goal = SAG.copy()
+    goal[0] = 1.0  # a blocked coxa: no more than the compliance ramp's worth
+    loaded = np.array([True, True, False, True, True, True])
+    off = compliance.carried(goal, position, loaded, BOUND)
+    assert off[0, 0] == BOUND
+    np.testing.assert_allclose(off[2], 0.0)
+    np.testing.assert_allclose(off[1], SAG[3:6])
+
+
+def test_a_hand_over_starts_at_the_goals_held_and_a_lift_off_lets_go_without_a_jump() -> None:
+    position = np.linspace(-0.5, 0.5, 18)
+    goal = position + SAG
+    loaded = np.array([True] * 5 + [False])
+    c = compliance.CarriedLoad(BOUND)
+    c.start_from(goal, position, loaded)
+    cmd = c.command(position, loaded, DT)  # the new writer wants the legs where they are
+    np.testing.assert_allclose(cmd.reshape(6, 3)[:5], goal.reshape(6, 3)[:5])
+    np.testing.assert_allclose(cmd.reshape(6, 3)[5], position.reshape(6, 3)[5])
+    lifted = loaded.copy()
+    lifted[0] = False  # front_left lifts off
+    steps = []
+    for _ in range(int(compliance.RAMP_S / DT) + 2):
+        prev, cmd = cmd, c.command(position, lifted, DT)
+        steps.append(np.max(np.abs(cmd - prev)))
+    np.testing.assert_allclose(cmd.reshape(6, 3)[0], position.reshape(6, 3)[0])
+    np.testing.assert_allclose(cmd.reshape(6, 3)[1:5], goal.reshape(6, 3)[1:5])
+    assert max(steps) <= np.max(np.abs(SAG)) * DT / compliance.RAMP_S + 1e-12
+    # its next stance carries nothing from the hand-over: the gait loads it itself
+    np.testing.assert_allclose(c.command(position, loaded, DT).reshape(6, 3)[0],
+                               position.reshape(6, 3)[0])
+    c.start_from(None, position, loaded)  # nothing known: nothing carried
+    np.testing.assert_allclose(c.command(position, loaded, DT), position)
+
+
+@given(st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18),
+       st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18),
+       st.lists(st.floats(-3.0, 3.0), min_size=18, max_size=18),
+       st.lists(st.booleans(), min_size=6, max_size=6), st.integers(1, 30))
+def test_a_command_is_never_further_than_the_bound_from_the_joints_wanted(
+        goal: list[float], position: list[float], desired: list[float], loaded: list[bool],
+        ticks: int) -> None:
+    c = compliance.CarriedLoad(BOUND)
+    c.start_from(np.asarray(goal), np.asarray(position), np.asarray(loaded))
+    for k in range(ticks):
+        now_loaded = np.asarray(loaded) & (k % 7 != 3)
+        cmd = c.command(np.asarray(desired), now_loaded, DT)
+        assert np.max(np.abs(cmd - np.asarray(desired))) <= BOUND + 1e-12
