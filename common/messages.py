@@ -572,7 +572,8 @@ _CONSTRAINTS = Schema("constraints", {
 DESCRIPTION = Schema(
     "description",
     {
-        "robot": (f_str(maxlen=64), REQ),
+        "robot": (f_str(maxlen=64), REQ),  # the instance's name in the keys
+        "model": (f_str(maxlen=64), OPT),  # the robot model it runs
         "description": (f_str(maxlen=4096), OPT),
         "legs": (f_list(f_str(maxlen=32), N_LEGS), REQ),
         "links": (f_map(Schema("links", {"coxa": (f_num(0.0, 10.0), REQ),

@@ -357,6 +357,22 @@ def test_dry_run_reports_the_plan(tmp_path: Path, host: str) -> None:
         assert not re.search(r"start\s+driver", r.stdout)
 
 
+@pytest.mark.parametrize("host", deploy.HOSTS)
+def test_a_robot_of_another_name_runs_its_model_on_every_host(tmp_path: Path, host: str) -> None:
+    env = {"HEXAPOD_SECRETS": str(tmp_path / "s"), "HEXAPOD_RUN_DIR": str(tmp_path / "run")}
+    extra = ["--sim"] if host == "laptop" else []
+    r = run_deploy("up", "--host", host, "--dry-run", "--robot", "beta", "--model",
+                   "phantomx_long", *extra, env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    starts = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("start")]
+    assert starts and all("--robot beta --model phantomx_long" in ln for ln in starts
+                          if "hexapod router" not in ln), r.stdout
+    bad = run_deploy("up", "--host", host, "--dry-run", "--robot", "beta", env=env)
+    assert bad.returncode == 1 and "--model M" in bad.stderr  # no model named beta
+    bad = run_deploy("up", "--host", host, "--dry-run", "--robot", "a/b", env=env)
+    assert bad.returncode == 1 and "only letters" in bad.stderr
+
+
 def test_laptop_up_without_secrets_fails_with_advice(tmp_path: Path) -> None:
     env = {"HEXAPOD_SECRETS": str(tmp_path), "HEXAPOD_RUN_DIR": str(tmp_path / "run")}
     r = run_deploy("up", "--host", "laptop", env=env)

@@ -111,7 +111,9 @@ def test_handlers_good(robot: str) -> None:
     assert np.allclose(IK_REPLY.decode(out)["joints"], _joints(robot), atol=1e-12)
     assert _ask(h, "ik", pack({"tips": _far_leg2(robot)})) == "unreachable: legs [2]"
     desc = DESCRIPTION.decode(h.description_payload)
-    assert desc["robot"] == robot
+    assert desc["robot"] == robot and desc["model"] == model.name
+    named = DESCRIPTION.decode(KinematicsHandlers(model, robot="beta").description_payload)
+    assert named["robot"] == "beta" and named["model"] == model.name
 
 
 @pytest.mark.parametrize(("name", "kind", "payload", "expected"), BAD_REQUESTS,

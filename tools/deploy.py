@@ -41,6 +41,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.keys import is_name
+from common.model import ModelError, load_model
 from common.paths import checkout_root, deploy_dir, robot_help, var_dir
 from tools.launcher import (
     Interrupted,
@@ -667,7 +669,7 @@ def _onebox_plan(args: argparse.Namespace) -> Plan:
     robot = args.robot
     rd = run_dir()
     servo, imu = str(rd / f"{robot}-servo"), str(rd / f"{robot}-imu")
-    common = ["--robot", robot, "--zenoh-config", client_cfg]
+    common = [*robot_args(args), "--zenoh-config", client_cfg]
     specs = [
         ServiceSpec("router", ["--zenoh-config", router_cfg], "router ready",
                     "services.router.main"),
@@ -676,7 +678,7 @@ def _onebox_plan(args: argparse.Namespace) -> Plan:
         ServiceSpec("driver", [*common, "--servo-port", servo, "--imu-port", imu],
                     "driver ready", "services.driver.main"),
     ]
-    specs += _laptop_specs(robot, lambda _svc: client_cfg, _telemetry(args, robot))
+    specs += _laptop_specs(robot_args(args), lambda _svc: client_cfg, _telemetry(args, robot))
     return Plan("onebox", specs, notes=["loopback router tcp/127.0.0.1:7447, no ACL"])
 
 
@@ -687,13 +689,20 @@ def _telemetry(args: argparse.Namespace, robot: str) -> list[str] | None:
     return telemetry_args(args.record.format(robot=robot), live=args.live, viewer=args.viewer)
 
 
-def _laptop_specs(robot: str, config_of, telemetry: list[str] | None) -> list[ServiceSpec]:
+def robot_args(args: argparse.Namespace) -> list[str]:
+    """``--robot NAME`` (the keys) and ``--model M`` when the model is not named so."""
+    model = getattr(args, "model", None)
+    return ["--robot", args.robot, *(["--model", model] if model else [])]
+
+
+def _laptop_specs(robot: list[str], config_of, telemetry: list[str] | None
+                  ) -> list[ServiceSpec]:
     specs = []
     for svc in LAPTOP_SERVICES:
         extra = (telemetry or []) if svc == "telemetry" else []
         if svc == "telemetry" and telemetry is None:
             continue
-        specs.append(ServiceSpec(svc, ["--robot", robot, "--zenoh-config", config_of(svc),
+        specs.append(ServiceSpec(svc, [*robot, "--zenoh-config", config_of(svc),
                                        *extra], f"{svc} ready", f"services.{svc}.main",
                                  timeout=900.0 if svc == "stabiliser" else 60.0))
     return specs
@@ -724,15 +733,16 @@ def _laptop_plan(args: argparse.Namespace, dry_run: bool) -> Plan:
         driver_cfg = board.out / "driver.json5"
         if not dry_run:
             plan.renders["driver (local)"] = render_pandaboard(board)["driver"]
-        plan.specs.append(ServiceSpec("sim", ["--robot", args.robot, "--zenoh-config",
+        plan.specs.append(ServiceSpec("sim", [*robot_args(args), "--zenoh-config",
                                               cfg["sim"], "--scene", args.scene,
                                               "--servo-port", servo, "--imu-port", imu],
                                       "sim ready", "services.sim.main"))
-        plan.specs.append(ServiceSpec("driver", ["--robot", args.robot, "--zenoh-config",
+        plan.specs.append(ServiceSpec("driver", [*robot_args(args), "--zenoh-config",
                                                  str(driver_cfg), "--servo-port", servo,
                                                  "--imu-port", imu],
                                       "driver ready", "services.driver.main"))
-    plan.specs += _laptop_specs(args.robot, lambda svc: cfg[svc], _telemetry(args, args.robot))
+    plan.specs += _laptop_specs(robot_args(args), lambda svc: cfg[svc],
+                                _telemetry(args, args.robot))
     plan.notes.append(f"board connects to {args.tls_listen} (mTLS + user driver)"
                       if opts.tls else "TLS off: the board cannot connect")
     return plan
@@ -755,7 +765,7 @@ def _pandaboard_plan(args: argparse.Namespace, dry_run: bool) -> Plan:
     if not dry_run and not config.is_file():
         raise DeployError(f"{config} missing: `hexapod deploy render --host pandaboard "
                           f"--secrets {args.secrets} --router tls/LAPTOP:{TLS_PORT}`")
-    plan.specs.append(ServiceSpec("driver", ["--robot", args.robot, "--servo-port",
+    plan.specs.append(ServiceSpec("driver", [*robot_args(args), "--servo-port",
                                              args.servo_port, "--imu-port", args.imu_port,
                                              "--zenoh-config", str(config)],
                                   "driver ready", "services.driver.main"))
@@ -781,7 +791,20 @@ def _systemctl(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(["systemctl", *args], capture_output=True, text=True, check=False)
 
 
+def check_robot(args: argparse.Namespace) -> None:
+    """DeployError unless --robot is a key-safe name and the model loads."""
+    if not is_name(args.robot):
+        raise DeployError(f"--robot {args.robot!r}: a robot's name has only letters, digits, "
+                          "'_' and '-' (a model file goes in --model)")
+    try:
+        load_model(args.model or args.robot)
+    except ModelError as exc:
+        hint = "" if args.model else f" (robot {args.robot!r} of a model: --model M)"
+        raise DeployError(f"{exc}{hint}") from None
+
+
 def cmd_up(args: argparse.Namespace) -> int:
+    check_robot(args)
     if args.host == "onebox":
         plan = _onebox_plan(args)
     elif args.host == "laptop":
@@ -998,7 +1021,10 @@ def _parser() -> argparse.ArgumentParser:
     u.add_argument("--host", required=True, choices=HOSTS)
     u.add_argument("--dry-run", action="store_true", help="print the plan, start nothing")
     u.add_argument("--robot", default=os.environ.get("HEXAPOD_ROBOT", "phantomx"),
-                   help=robot_help("the robot (its name in the keys, and its model)"))
+                   metavar="NAME", help="the robot's name in the keys (hexapod/NAME/...), "
+                   "and its model unless --model")
+    u.add_argument("--model", default=None, metavar="M",
+                   help=f"{robot_help('the robot model')} (default: --robot)")
     u.add_argument("--scene", default="flat", choices=["flat", "plate", "slope"])
     u.add_argument("--record", default=str(var_dir() / "recordings" / "deploy-{robot}.rrd"),
                    metavar="FILE",

@@ -22,12 +22,16 @@ from common.model import RobotModel
 log = logging.getLogger(__name__)
 
 
-def description_dict(model: RobotModel, calibration_hash: str = "") -> dict[str, Any]:
+def description_dict(model: RobotModel, calibration_hash: str = "",
+                     robot: str | None = None) -> dict[str, Any]:
     """The description payload of DESIGN.md §4, in SI units; ``calibration_hash`` is that
-    of the servo calibration in force ("" when there is none: common/calibration.py)."""
+    of the servo calibration in force ("" when there is none: common/calibration.py).
+    ``robot``: the instance's name in the keys (default the model's); ``model`` names the
+    model it runs."""
     c = model.constraints
     return {
-        "robot": model.name,
+        "robot": robot or model.name,
+        "model": model.name,
         "description": model.description,
         "legs": list(model.legs),
         "links": {"coxa": model.links.coxa, "femur": model.links.femur,
@@ -56,11 +60,12 @@ def description_dict(model: RobotModel, calibration_hash: str = "") -> dict[str,
 class KinematicsHandlers:
     """FK / IK / description for one robot model."""
 
-    def __init__(self, model: RobotModel, calibration_hash: str = "") -> None:
+    def __init__(self, model: RobotModel, calibration_hash: str = "",
+                 robot: str | None = None) -> None:
         self.model = model
         # The description never changes while the service runs: checked and packed once.
-        self.description_payload = DESCRIPTION.encode(**description_dict(model,
-                                                                         calibration_hash))
+        self.description_payload = DESCRIPTION.encode(**description_dict(
+            model, calibration_hash, robot))
 
     def fk(self, req: dict[str, Any]) -> dict[str, Any]:
         """``{joints[18]}`` → ``{tips[6][3]}`` in B (eq. 4.3, closed form of 4.5–4.7)."""

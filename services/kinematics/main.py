@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     except calibration.CalibrationError as exc:
         print(f"hexapod {SERVICE}: {exc}", file=sys.stderr)
         return 2
-    handlers = KinematicsHandlers(model, cal.hash if cal is not None else "")
+    handlers = KinematicsHandlers(model, cal.hash if cal is not None else "",
+                                  instance_name(args, model.name))
     keys = Keys(instance_name(args, model.name))
     stop = stop_event()
 
