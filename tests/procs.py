@@ -30,7 +30,7 @@ class Proc:
     """A child process whose output lines are collected on a thread."""
 
     def __init__(self, args: list[str], env: dict[str, str] | None = None,
-                 cwd: Path | None = None) -> None:
+                 cwd: Path | None = None, stdin: bool = False) -> None:
         full_env = dict(os.environ)
         full_env.setdefault("PYTHONUNBUFFERED", "1")
         if env:
@@ -39,6 +39,7 @@ class Proc:
         self.popen = subprocess.Popen(
             args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             env=full_env, cwd=str(cwd or REPO), start_new_session=True,
+            stdin=subprocess.PIPE if stdin else None,
         )
         self.lines: list[str] = []
         self._q: queue.Queue[str] = queue.Queue()
@@ -115,6 +116,19 @@ class Proc:
 def hexapod(*args: str, env: dict[str, str] | None = None) -> Proc:
     """Run ``hexapod ARGS`` with the interpreter running the tests."""
     return Proc([sys.executable, "-m", "tools.cli", *args], env=env)
+
+
+class Teleop(Proc):
+    """``hexapod teleop ARGS`` with its stdin a pipe the test types into."""
+
+    def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
+        super().__init__([sys.executable, "-m", "tools.cli", "teleop", *args], env=env,
+                         stdin=True)
+
+    def type(self, keys: str) -> None:
+        assert self.popen.stdin is not None
+        self.popen.stdin.write(keys)
+        self.popen.stdin.flush()
 
 
 # --- process trees (Linux /proc) -------------------------------------------------------

@@ -51,7 +51,7 @@ from common.model import load_model  # noqa: E402
 from common.protocol import ax18a  # noqa: E402
 from common.session import close_quietly  # noqa: E402
 from tests.acl_flows import any_robot, flow_problems, read_tap, tap_env  # noqa: E402
-from tests.procs import REPO, Proc, free_port, hexapod  # noqa: E402
+from tests.procs import REPO, Proc, Teleop, free_port, hexapod  # noqa: E402
 from tools import deploy  # noqa: E402
 
 pytestmark = [
@@ -216,6 +216,25 @@ def scenario(stack: Stack) -> Iterator[Scenario]:
         torque = _query(operator, keys.servo_torque, msg.TORQUE_REQUEST.encode(enable=True))
         assert torque["enabled"], torque
         _query(operator, keys.sim_control, msg.pack({"op": "status"}))
+
+        # A person's keyboard teleop with the operator's login: a latched key walks the
+        # robot at a velocity, quitting stops it (its flows are the operator's).
+        t_tele = time.monotonic()
+        tele = Teleop("--robot", ROBOT, "--zenoh-config", str(stack.config("operator")),
+                      "--latch", env=stack.env)
+        try:
+            tele.wait_for("teleop ready", timeout=60)
+            tele.type("w")
+            seen.wait("the gait walking at the teleop's velocity", lambda: any(
+                rx > t_tele and st["mode"] == "walking" and st.get("velocity", [0.0])[0] > 0.0
+                for rx, st in seen.status))
+            tele.type("x")
+            assert tele.popen.wait(timeout=15) == 0, tele.output()
+            t_quit = time.monotonic()
+            seen.wait("the gait idle after the teleop quit", lambda: any(
+                rx > t_quit and st["mode"] == "idle" for rx, st in seen.status))
+        finally:
+            tele.stop()
 
         # The operator's tool, `hexapod walk` (its flows are those of a walk: it follows the
         # gait's status and the ground truth, then puts the goal — here: stand).

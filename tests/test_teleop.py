@@ -3,11 +3,7 @@
 from __future__ import annotations
 
 import math
-import os
 import queue
-import subprocess
-import sys
-import threading
 import time
 
 import pytest
@@ -17,7 +13,7 @@ from hypothesis import strategies as st
 from common import messages as msg
 from common.keys import Keys
 from common.model import load_model
-from tests.procs import REPO, Proc, hexapod
+from tests.procs import Teleop, hexapod
 from tools import teleop_keys as tk
 from tools.teleop import render
 
@@ -223,26 +219,6 @@ def test_render_without_and_with_status() -> None:
 
 
 # --- the tool driving a gait ----------------------------------------------------------------
-
-
-class Teleop(Proc):
-    """``hexapod teleop`` with its stdin a pipe the test types into."""
-
-    def __init__(self, *args: str) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.args = [sys.executable, "-m", "tools.cli", "teleop", *args]
-        self.popen = subprocess.Popen(self.args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True, env=env,
-                                      cwd=str(REPO), start_new_session=True)
-        self.lines = []
-        self._q = queue.Queue()
-        self._t = threading.Thread(target=self._pump, daemon=True)
-        self._t.start()
-
-    def type(self, keys: str) -> None:
-        assert self.popen.stdin is not None
-        self.popen.stdin.write(keys)
-        self.popen.stdin.flush()
 
 
 @pytest.mark.slow
