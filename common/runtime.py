@@ -10,6 +10,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -116,6 +117,17 @@ class _SignalledEvent(threading.Event):
                 return True
             if deadline is not None and time.monotonic() >= deadline:
                 return False
+
+
+# A thread that wants the GIL waits this long before the holder must let go. Python's
+# default 5 ms is a quarter of the gait's period: a tick, or a servo state the monitor
+# is to classify, woken while a zenoh callback decodes could go out that late.
+SWITCH_INTERVAL_S = 0.0005
+
+
+def short_gil_switch() -> None:
+    """For a service on a deadline whose zenoh callbacks run Python beside its worker."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 
 def stop_event() -> threading.Event:

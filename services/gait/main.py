@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 import queue
-import sys
 import threading
 import time
 from dataclasses import replace
@@ -34,6 +33,7 @@ from common.runtime import (
     model_arg,
     service_parser,
     setup_logging,
+    short_gil_switch,
     stop_event,
 )
 from common.session import close_quietly, open_session, reply_error
@@ -47,7 +47,6 @@ from services.gait.schedule import GAITS
 from services.gait.timing import LoopTiming, Tick
 
 OWNER_TIMEOUT_S = 0.5
-SWITCH_INTERVAL_S = 0.0005
 TIMING_LOG_TICKS = 200_000  # ≈ 67 min at 50 Hz: the ticks --timing-log keeps (the newest)
 
 
@@ -71,10 +70,7 @@ def main(argv: list[str]) -> int:
     if not (1.0 <= args.rate <= 200.0):
         p.error("--rate must be within 1..200 Hz")
     stop = stop_event()
-    # A thread that wants the GIL waits this long before the holder must let go: Python's
-    # default 5 ms is a quarter of the period, so a tick woken while a callback decodes
-    # could go out that late.
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    short_gil_switch()
     model = load_model(model_arg(args))
     keys = Keys(instance_name(args, model.name))
     overrides = {k: v for k, v in (("stride", args.stride), ("step_height", args.step_height),

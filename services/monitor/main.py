@@ -16,7 +16,14 @@ import zenoh
 from common import messages as msg
 from common.keys import Keys
 from common.model import load_model
-from common.runtime import instance_name, model_arg, service_parser, setup_logging, stop_event
+from common.runtime import (
+    instance_name,
+    model_arg,
+    service_parser,
+    setup_logging,
+    short_gil_switch,
+    stop_event,
+)
 from common.session import close_quietly, open_session
 from common.wire import Rejections, on_message
 from services.monitor.logic import StateMonitor
@@ -27,6 +34,7 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     log = setup_logging(args.log_level, "monitor")
     stop = stop_event()
+    short_gil_switch()
     model = load_model(model_arg(args))
     keys = Keys(instance_name(args, model.name))
     monitor = StateMonitor(model)
