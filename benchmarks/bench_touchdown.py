@@ -10,7 +10,11 @@ contacts:
 * latency: detection time − the first truth contact of that foot in the descent;
 * false touchdown: a detection while the truth foot is not in contact;
 * missed: a descent whose foot touched the ground (truth) before the swing's end but was
-  not detected (the swing then ends as planned).
+  not detected (the swing then ends as planned), split by how far the goal still went
+  down after the first contact: ``early`` (≥ EARLY_M: the ground was well above where
+  the swing aimed — a step, a bump — the case the detector is for) and ``late`` (the
+  ground where planned, met in the last millimetres of the descent; ending the swing
+  there changes nothing).
 
 Usage: ``hexapod bench touchdown [--robot R] [--scenes flat step rough slope:20]
 [--seconds S]``.
@@ -42,6 +46,7 @@ from services.sim.physics import SimRobot  # noqa: E402
 AX_TICK = math.radians(300.0) / 1023.0
 GAIT_DT = 0.02
 POLLS_PER_TICK = 2  # 100 Hz servo states
+EARLY_M = 0.01  # m of goal descent left after the first contact: an early contact
 
 
 def walk(robot: str, scene: str, seconds: float, seed: int = 1) -> dict:
@@ -56,7 +61,7 @@ def walk(robot: str, scene: str, seconds: float, seed: int = 1) -> dict:
     # per leg: the open descent (start time, first truth contact) while watched
     open_: list[dict | None] = [None] * N_LEGS
     latencies: list[float] = []
-    false_td = missed = descents = detected = 0
+    false_td = missed = early_missed = descents = detected = 0
     for _ in range(int(seconds / GAIT_DT)):
         out = gen.tick(GAIT_DT)
         for j in range(N_JOINTS):
@@ -73,10 +78,13 @@ def walk(robot: str, scene: str, seconds: float, seed: int = 1) -> dict:
             for i in range(N_LEGS):
                 d = open_[i]
                 if watched[i] and d is None:
-                    d = open_[i] = {"first": t if contacts[i] else None}
+                    d = open_[i] = {"first": t if contacts[i] else None,
+                                    "z_first": goal_tips[i, 2] if contacts[i] else None}
                     descents += 1
                 if d is not None and d["first"] is None and contacts[i]:
-                    d["first"] = t
+                    d["first"], d["z_first"] = t, goal_tips[i, 2]
+                if d is not None:
+                    d["z_last"] = goal_tips[i, 2]
                 if hits[i] and gen.contact(i):
                     detected += 1
                     if not contacts[i]:
@@ -85,13 +93,15 @@ def walk(robot: str, scene: str, seconds: float, seed: int = 1) -> dict:
                         latencies.append(t - d["first"])
                     open_[i] = None
                 elif d is not None and not watched[i]:  # the swing ended undetected
-                    missed += d["first"] is not None
+                    if d["first"] is not None:
+                        missed += 1
+                        early_missed += d["z_first"] - d["z_last"] >= EARLY_M
                     open_[i] = None
         rpy = np.asarray(quat_to_rpy(np.asarray(sim.imu_quaternion())))
         gen.observe_ground(tips, rpy, out.stance)
     lat = np.asarray(latencies)
     return {"scene": scene, "descents": descents, "detected": detected,
-            "false": false_td, "missed": missed,
+            "false": false_td, "missed": missed, "early_missed": early_missed,
             "latency_ms": (np.percentile(lat * 1e3, [50, 90, 100]).round(1).tolist()
                            if len(lat) else None),
             "reached_x": float(sim.truth()["position"][0])}
@@ -106,13 +116,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     print(f"touchdown sensing, {args.robot}, {args.seconds:g} s per scene (sim time)")
     print("| scene | watched descents | detected | false | missed (truth contact, not "
-          "detected) | latency p50 / p90 / max ms | reached x m |")
+          f"detected): early (≥ {EARLY_M * 1e3:g} mm of descent left) / late | latency p50 / "
+          "p90 / max ms | reached x m |")
     print("|---|---|---|---|---|---|---|")
     for scene in args.scenes:
         t0 = time.perf_counter()
         r = walk(args.robot, scene, args.seconds)
         lat = "–" if r["latency_ms"] is None else " / ".join(f"{v:g}" for v in r["latency_ms"])
-        print(f"| {scene} | {r['descents']} | {r['detected']} | {r['false']} | {r['missed']} |"
+        late = r["missed"] - r["early_missed"]
+        print(f"| {scene} | {r['descents']} | {r['detected']} | {r['false']} | "
+              f"{r['early_missed']} / {late} |"
               f" {lat} | {r['reached_x']:.2f} |  ({time.perf_counter() - t0:.0f} s)",
               flush=True)
     return 0

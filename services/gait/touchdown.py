@@ -11,6 +11,16 @@ the air lags it. :class:`TouchdownDetector` calls a watched leg down when that v
 error exceeds ``TOLERANCE`` plus what the goal's own descent speed explains (``LAG_S`` of
 it), in ``CONFIRM`` servo states in a row.
 
+It sees few of the early contacts (the ground well above where the swing aimed: 6 of
+23 on the step, 6 of 34 on rough ground, ``hexapod bench touchdown``): a foot that
+meets the ground early mostly pushes the light body up and tilts it instead of stopping
+in B — on the step the body-frame error stayed within −8 … +5 mm while the goal went on
+down 15–30 mm after the contact. Measured and not kept: heights above the plane through
+the support feet (52 detections on the step but 13 false, and the walk stalled at
+0.55 m: the plane tilts with the support legs' unequal sag, a lever at the swing foot),
+the body's rise subtracted as a common offset (4 detected), tolerance 8–12 mm or three
+states to confirm (0–7 detected).
+
 :class:`FootholdMemory` keeps where feet found the ground, in the gait's odometry frame,
 as the height above (or below) the ground plane the gait had observed then: the legs on
 one side step in each other's tracks, so a bump or a step the front foot found is under
