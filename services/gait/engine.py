@@ -163,6 +163,7 @@ class GaitEngine:
             compliance.full_error(model.servos.compliance_margin))
         self.rejoin = False  # after the driver did not follow: rejoin from `measured`
         self.sent: np.ndarray | None = None  # the last joints commanded in this stream
+        self.stream = 0  # counts stream ends: a command computed ahead belongs to one
         self._driver_counts: dict[str, int] | None = None
         self.velocity_until: float | None = None
         self.sensing: str | None = None  # why the newest state is unknown (None: known)
@@ -239,6 +240,7 @@ class GaitEngine:
             self.owner = m.get("owner") or "unknown"
             g.pause()
             self.sent = None  # the stream ends here; the next one starts from the servos
+            self.stream += 1
         elif op == "resume":
             self.owner = None
             if self.safety is not None and self.blocked() is None:
@@ -441,6 +443,7 @@ class GaitEngine:
         self._note(self._sensing_check(now))
         if g.mode == "paused" or self.servos != "owned":
             self.sent = None  # the next stream starts where the servos are told to be
+            self.stream += 1
             return None
         if self.sent is None:  # a new stream: from the load the servos carry now
             self.carried.start_from(self.goal_held, self.measured, g.stance)
@@ -465,6 +468,12 @@ class GaitEngine:
                             STEP_FRACTION * self.envelope.v_max * self.period)
         self.sent = joints
         return joints
+
+    def may_send(self, stream: int) -> bool:
+        """Whether joints :meth:`tick` returned in ``stream`` may still go out: the stream
+        has not ended since (a pause, the servos lost), the gait is not paused."""
+        return (stream == self.stream and self.generator.mode != "paused"
+                and self.servos == "owned")
 
     def _note(self, line: str | None) -> None:
         if line and len(self.notes) < 16:

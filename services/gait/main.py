@@ -21,6 +21,7 @@ import threading
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -221,19 +222,26 @@ def main(argv: list[str]) -> int:
     print("gait ready", flush=True)
     next_t = time.monotonic()
     seq = 0
+    # Each tick sends the goal computed in the tick before, then computes the next one:
+    # what goes out on the deadline waits only for the wake-up, not for the generator's
+    # work (0.3 ms median, 2–5 ms at worst), at the price of one period between sensing
+    # and a goal. A goal computed ahead is dropped if its stream ended meanwhile (a
+    # pause, the servos released).
+    ahead: tuple[Any, int] | None = None  # (joints, stream)
     while not stop.is_set():
         woke = now = time.monotonic()
         sent = math.nan
         with lock:  # a pause taken after this tick sends nothing more
-            joints = engine.tick(now)
-            if joints is not None:
+            if ahead is not None and engine.may_send(ahead[1]):
                 seq += 1
                 # t: the tick this goal belongs to (the driver's slew limit measures with
                 # it), not the moment it goes out.
-                cmd_pub.put(msg.SERVO_CMD.encode(position=[float(v) for v in joints],
+                cmd_pub.put(msg.SERVO_CMD.encode(position=[float(v) for v in ahead[0]],
                                                  t=next_t, seq=seq, source=SELF))
                 sent = time.monotonic()
-            status = engine.status(now)  # after the command: it is what waits on us
+            joints = engine.tick(now)  # for the next deadline
+            ahead = None if joints is None else (joints, engine.stream)
+            status = engine.status(now)
             lines = engine.take_notes()
             measured = (newest[0], newest[1])
         status_pub.put(msg.GAIT_STATUS.encode(**status))
