@@ -13,8 +13,9 @@ relax and the body drop once more.
 A commander therefore never starts a stream from the measured joints alone. At a
 hand-over the offset the servos carry is ``goal − present position`` (the goals the
 driver holds, the positions it measures; the driver's acquire reply gives both): the new
-writer adds it to the joints it wants on the legs that stay in support, so its first
-command is the goal already held and the body does not drop (:func:`carried`). The
+writer adds it to the femur and tibia joints it wants on the legs that stay in support,
+so its first command holds the body as the goals already held do and it does not drop
+(:func:`carried`; not the coxa's: see there). The
 gait keeps it on each leg until that leg lifts off (ramped out over RAMP_S, so no
 command jumps); its own commands then load the leg as before
 (:class:`CarriedLoad`).
@@ -47,11 +48,19 @@ def full_error(compliance_margin: int, slope: int = AX_DEFAULT_SLOPE) -> float:
 
 def carried(goal: np.ndarray, position: np.ndarray, loaded: np.ndarray, bound: float
             ) -> np.ndarray:
-    """(6, 3): the offset the servos carry now on the ``loaded`` legs (goal − position,
-    clipped), zero on the others."""
+    """(6, 3): the offset the femur and tibia servos carry now on the ``loaded`` legs
+    (goal − position, clipped), zero on the others and on every coxa.
+
+    The coxa turns about the body's vertical axis: it carries only horizontal foot forces,
+    which on legs standing still are the legs bracing against each other on the ground,
+    not the body's weight. Kept across a recovery that shifts the body they add to it:
+    with them carried, the stabilised long robot latched coxa overloads on legs that did
+    not slip (front_right, middle_right) where neither it nor the unstabilised robot had
+    before (the grid's 0.5 s and 1 s cells)."""
     off = np.clip((np.asarray(goal, float) - np.asarray(position, float)).reshape(6, 3),
                   -bound, bound)
     off[~np.asarray(loaded, dtype=bool)] = 0.0
+    off[:, 0] = 0.0
     return off
 
 

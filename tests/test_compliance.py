@@ -22,12 +22,14 @@ def test_the_bound_is_the_compliance_ramp_at_the_ax_default_slope() -> None:
 def test_carried_is_goal_minus_position_on_the_loaded_legs_clipped() -> None:
     position = np.zeros(18)
     goal = SAG.copy()
-    goal[0] = 1.0  # a blocked coxa: no more than the compliance ramp's worth
+    goal[1] = 1.0  # a blocked femur: no more than the compliance ramp's worth
+    goal[3] = 0.05  # a coxa braced sideways: not carried (not the body's weight)
     loaded = np.array([True, True, False, True, True, True])
     off = compliance.carried(goal, position, loaded, BOUND)
-    assert off[0, 0] == BOUND
+    assert off[0, 1] == BOUND
     np.testing.assert_allclose(off[2], 0.0)
     np.testing.assert_allclose(off[1], SAG[3:6])
+    np.testing.assert_allclose(off[:, 0], 0.0)
 
 
 def test_a_hand_over_starts_at_the_goals_held_and_a_lift_off_lets_go_without_a_jump() -> None:
