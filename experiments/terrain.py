@@ -140,6 +140,8 @@ def run_terrain(robot: str, stabiliser: str, scene_spec: str, out: Path,
         t_end, stalled = walk_until_stalled(r, t_start, 30.0 + 4.0 * dist / 0.05)
         win = r.window(t_start, t_end)
         physics = dict(st.get("physics") or {})
+        with r.lock:  # how the walk ended, as the gait says (why a stalled walk stopped)
+            gait_end = {k: r.status.get(k) for k in ("mode", "reason", "owner")}
     res = score_walk(win["truth"], win["states"], win["events"],
                      tuple(0.5 * v for v in model.masses.body_size), start, scene)
     roll_t, pitch_t = model.terrain.least_tilt(math.radians(angle), 0.0)
@@ -148,7 +150,8 @@ def run_terrain(robot: str, stabiliser: str, scene_spec: str, out: Path,
                least_tilt_deg=math.degrees(abs(pitch_t)),
                pitch_target_deg=max(5.0, math.degrees(abs(pitch_t)) + 2.0),
                terrain_seed=terrain_seed if scene == "rough" else None,
-               physics=physics, recording=rrd.name, wall_s=time.time() - t0)
+               physics=physics, recording=rrd.name, wall_s=time.time() - t0,
+               gait_at_end=gait_end)
     return res
 
 
@@ -156,7 +159,7 @@ def table(results: list[dict[str, Any]]) -> str:
     """The per-scene table (markdown)."""
     head = ("| robot | scene | reached x m | time s | max abs pitch / roll | σ pitch / roll | "
             "on the slope: max abs pitch (target) | losses | critical | recoveries | failed |"
-            " stalled |")
+            " stalled (the gait then) |")
     rows = [head, "|" + "---|" * 12]
     for r in results:
         if r.get("error"):
@@ -172,8 +175,16 @@ def table(results: list[dict[str, Any]]) -> str:
             f"{r['duration_s']:.0f} | {r['max_abs_pitch_deg']:.1f}° / "
             f"{r['max_abs_roll_deg']:.1f}° | {r['sigma_pitch_deg']:.2f}° / "
             f"{r['sigma_roll_deg']:.2f}° | {slope} | {r['losses']} | {r['critical_states']} | "
-            f"{r['recoveries']} | {r['failed_recoveries']} | {'yes' if r['stalled'] else 'no'} |")
+            f"{r['recoveries']} | {r['failed_recoveries']} | {_stalled(r)} |")
     return "\n".join(rows) + "\n"
+
+
+def _stalled(r: dict[str, Any]) -> str:
+    if not r["stalled"]:
+        return "no"
+    end = r.get("gait_at_end") or {}
+    why = ", ".join(str(end[k]) for k in ("mode", "reason") if end.get(k))
+    return f"yes ({why})" if why else "yes"
 
 
 def run_all(robot: str, stabiliser: str, scenes: list[str], out: Path, terrain_seed: int,
