@@ -41,14 +41,13 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.keys import is_name
-from common.model import ModelError, load_model
 from common.paths import checkout_root, deploy_dir, robot_help, var_dir
 from tools.launcher import (
     Interrupted,
     ServiceSpec,
     System,
     available,
+    check_robot,
     run_dir,
     telemetry_args,
 )
@@ -791,20 +790,11 @@ def _systemctl(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(["systemctl", *args], capture_output=True, text=True, check=False)
 
 
-def check_robot(args: argparse.Namespace) -> None:
-    """DeployError unless --robot is a key-safe name and the model loads."""
-    if not is_name(args.robot):
-        raise DeployError(f"--robot {args.robot!r}: a robot's name has only letters, digits, "
-                          "'_' and '-' (a model file goes in --model)")
-    try:
-        load_model(args.model or args.robot)
-    except ModelError as exc:
-        hint = "" if args.model else f" (robot {args.robot!r} of a model: --model M)"
-        raise DeployError(f"{exc}{hint}") from None
-
-
 def cmd_up(args: argparse.Namespace) -> int:
-    check_robot(args)
+    try:
+        check_robot(args.robot, args.model)
+    except ValueError as exc:
+        raise DeployError(str(exc)) from None
     if args.host == "onebox":
         plan = _onebox_plan(args)
     elif args.host == "laptop":

@@ -311,6 +311,19 @@ def select(specs: list[ServiceSpec], only: str) -> list[ServiceSpec]:
     return [s for s in specs if s.name == "router" or s.name in names]
 
 
+def check_robot(robot: str, model: str | None) -> None:
+    """ValueError unless ``robot`` is a key-safe name and its model (``model``, default
+    the robot's name) loads."""
+    if not is_name(robot):
+        raise ValueError(f"--robot {robot!r}: a robot's name has only letters, digits, '_' "
+                         "and '-' (a model file goes in --model)")
+    try:
+        load_model(model or robot)
+    except ModelError as exc:
+        hint = "" if model else f" (robot {robot!r} of a model: --model M)"
+        raise ValueError(f"{exc}{hint}") from None
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="hexapod up", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -358,14 +371,7 @@ def main(argv: list[str]) -> int:
         args.record.format(robot=args.robot), live=args.live, viewer=args.viewer)
     endpoint = args.connect or args.listen
     try:
-        if not is_name(args.robot):
-            raise ValueError(f"--robot {args.robot!r}: a robot's name has only letters, "
-                             "digits, '_' and '-' (a model file goes in --model)")
-        try:
-            load_model(args.model or args.robot)
-        except ModelError as exc:
-            hint = "" if args.model else f" (robot {args.robot!r} of a model: --model M)"
-            raise ValueError(f"{exc}{hint}") from None
+        check_robot(args.robot, args.model)
         if args.connect is None:
             check_listen(args.listen)
         sim_args = sim_physics_args({k: getattr(args, k) for k in SIM_PHYSICS_FLAGS})
