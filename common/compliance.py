@@ -64,14 +64,31 @@ def carried(goal: np.ndarray, position: np.ndarray, loaded: np.ndarray, bound: f
     return off
 
 
+def apply(desired: np.ndarray, offset: np.ndarray, lo: np.ndarray | None = None,
+          hi: np.ndarray | None = None) -> np.ndarray:
+    """(18,): ``desired + offset``, kept inside the joints' safe ranges ``[lo, hi]`` where
+    the desired joint is inside them (an offset never makes a command the envelope
+    refuses; a desired joint already outside is left for the envelope to refuse)."""
+    q = np.asarray(desired, dtype=float).reshape(18)
+    out = q + np.asarray(offset, dtype=float).reshape(18)
+    if lo is None or hi is None:
+        return out
+    inside = (q >= lo) & (q <= hi)
+    return np.where(inside, np.clip(out, lo, hi), out)
+
+
 class CarriedLoad:
     """The offset a stream carries on from the hand-over (module docstring)."""
 
-    def __init__(self, bound: float, ramp_s: float = RAMP_S) -> None:
+    def __init__(self, bound: float, ramp_s: float = RAMP_S,
+                 ranges: np.ndarray | None = None) -> None:
         if not (bound > 0.0 and ramp_s > 0.0):
             raise ValueError(f"bad settings: bound {bound}, ramp {ramp_s}")
         self.bound = bound
         self.ramp_s = ramp_s
+        # (18, 2) safe ranges (rad) the commands stay inside (common.envelope)
+        self.lo, self.hi = (None, None) if ranges is None else (
+            np.asarray(ranges, float)[:, 0], np.asarray(ranges, float)[:, 1])
         self.offset = np.zeros((6, 3))
         self.weight = np.zeros(6)
 
@@ -92,7 +109,7 @@ class CarriedLoad:
         lifted = ~np.asarray(loaded, dtype=bool)
         self.weight[lifted] = np.maximum(0.0, self.weight[lifted] - dt / self.ramp_s)
         self.offset[self.weight <= 0.0] = 0.0  # gone with the lift-off
-        return (q + self.weight[:, None] * self.offset).reshape(18)
+        return apply(q, self.weight[:, None] * self.offset, self.lo, self.hi)
 
     def applied(self) -> np.ndarray:
         """(6, 3): the offset in the last command."""

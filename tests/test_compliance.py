@@ -70,3 +70,20 @@ def test_a_command_is_never_further_than_the_bound_from_the_joints_wanted(
         now_loaded = np.asarray(loaded) & (k % 7 != 3)
         cmd = c.command(np.asarray(desired), now_loaded, DT)
         assert np.max(np.abs(cmd - np.asarray(desired))) <= BOUND + 1e-12
+
+
+def test_a_carried_offset_never_pushes_a_command_out_of_its_safe_range() -> None:
+    """A femur near its limit keeps what of the offset fits: the gait must not stop
+    itself (nor the stabiliser fail) for a command the offset alone made unsafe."""
+    ranges = np.tile([[-1.0, 1.0]], (18, 1))
+    c = compliance.CarriedLoad(BOUND, ranges=ranges)
+    position = np.full(18, 0.98)  # every joint 0.02 rad below its upper limit
+    position[2] = 1.5  # one already outside: left for the envelope to refuse
+    c.start_from(position + 0.1, position, np.ones(6, dtype=bool))
+    cmd = c.command(position, np.ones(6, dtype=bool), DT).reshape(6, 3)
+    np.testing.assert_allclose(cmd[1:, 1:], 1.0)  # clipped at the limit
+    assert cmd[0, 1] == 1.0
+    assert cmd[0, 2] == 1.6  # desired outside: the offset as is, for the envelope
+    np.testing.assert_allclose(cmd[:, 0], 0.98)  # coxae carry nothing
+    q = compliance.apply(np.zeros(18), np.full(18, 0.5), ranges[:, 0], ranges[:, 1])
+    np.testing.assert_allclose(q, 0.5)  # inside: untouched

@@ -160,7 +160,8 @@ class GaitEngine:
         self.goal_held: np.ndarray | None = None  # the goals the driver last wrote
         # the load the servos carried at a hand-over (common/compliance.py)
         self.carried = compliance.CarriedLoad(
-            compliance.full_error(model.servos.compliance_margin))
+            compliance.full_error(model.servos.compliance_margin),
+            ranges=np.asarray(self.envelope.ranges))
         self.rejoin = False  # after the driver did not follow: rejoin from `measured`
         self.sent: np.ndarray | None = None  # the last joints commanded in this stream
         self.stream = 0  # counts stream ends: a command computed ahead belongs to one

@@ -254,6 +254,7 @@ class StabiliserPolicy:
         self.rate = rate
         self.env = envelope.of_model(model)
         self.load_bound = compliance.full_error(model.servos.compliance_margin)
+        self.range_lo, self.range_hi = np.asarray(self.env.ranges, dtype=float).T
         self.alive: set[str] = set()
         self.phase = Phase.IDLE
         self.ep: Episode | None = None
@@ -547,7 +548,8 @@ class StabiliserPolicy:
         due = min(n - 1, int(math.floor((now - ep.t0) * self.rate + 1e-9)))
         out: list[Action] = []
         if due >= ep.sent:
-            q = [float(v) for v in ep.samples[due] + ep.carried]
+            q = [float(v) for v in compliance.apply(ep.samples[due], ep.carried,
+                                                    self.range_lo, self.range_hi)]
             bad = envelope.check_pose(self.env, q)
             if bad is not None:
                 return self._fail("stream", f"a recovery sample leaves the safety envelope: "
