@@ -94,7 +94,9 @@ class CarriedLoad:
 
     def start_from(self, goal: np.ndarray | None, position: np.ndarray | None,
                    loaded: np.ndarray) -> None:
-        """A new stream: carry the offset the servos carry now (unknown: none)."""
+        """A new stream: carry ``goal − position`` (the goals the servos hold against the
+        joints the new stream starts from: where they stand, or the stance it was handed;
+        unknown: nothing)."""
         loaded = np.asarray(loaded, dtype=bool)
         if goal is None or position is None or not (np.all(np.isfinite(goal))
                                                      and np.all(np.isfinite(position))):

@@ -180,7 +180,11 @@ def test_after_a_hand_back_the_gait_keeps_the_load_the_servos_carry_until_lift_o
     e.on_control({"op": "pause", "owner": "stabiliser"}, t)
     q = np.asarray(nominal_joints(MODEL), dtype=float)
     load = np.tile([0.0, 0.05, -0.05], 6)
-    e.on_servo_state([float(v) for v in q], None, t, t, goal=[float(v) for v in q + load])
+    # the legs sag a little below what the stabiliser's goals hold them to: the gait goes
+    # on from those goals (load against the stance handed over), not from the sag
+    sagging = q - np.tile([0.0, 0.03, -0.03], 6)
+    e.on_servo_state([float(v) for v in sagging], None, t, t,
+                     goal=[float(v) for v in q + load])
     e.on_control({"op": "set_nominal", "joints": [float(v) for v in q],
                   "nominal": [float(v) for v in q]}, t)
     e.on_control({"op": "resume"}, t)

@@ -446,8 +446,12 @@ class GaitEngine:
             self.sent = None  # the next stream starts where the servos are told to be
             self.stream += 1
             return None
-        if self.sent is None:  # a new stream: from the load the servos carry now
-            self.carried.start_from(self.goal_held, self.measured, g.stance)
+        if self.sent is None:
+            # A new stream continues from the goals the servos hold: on the legs that
+            # stand, their offset from the joints the gait stands in (the stabiliser's
+            # carried load after a hand-back; the sag when it rejoins from the legs).
+            here = self.measured if self.stand_up else g.commanded_joints
+            self.carried.start_from(self.goal_held, here, g.stance)
         if self.stand_up:
             joints = self.carried.command(self.stand_up.pop(0), np.ones(6, dtype=bool),
                                       self.period)
