@@ -201,6 +201,22 @@ def test_after_a_hand_back_the_gait_keeps_the_load_the_servos_carry_until_lift_o
     assert not np.any(e.carried.applied())
 
 
+def test_a_leg_past_its_safe_range_stands_up_from_the_nearest_safe_angle() -> None:
+    e = GaitEngine(MODEL, GaitGenerator(MODEL), RATE)
+    for name in ("driver", "monitor", "kinematics", "telemetry"):
+        e.on_alive(name, True, 0.0)
+    lo, hi = np.asarray(e.envelope.ranges).T
+    q0 = np.asarray(nominal_joints(MODEL), dtype=float)
+    q0[1] = hi[1] + 0.1  # front_left's femur 5.7° past its range
+    e.plan_stand_up(q0)
+    e.on_state(state(), 0.0)
+    _, outs = run(e, 0.0, 2.0)
+    outs = [q for q in outs if q is not None]
+    assert outs and e.safety is None  # it stood up, no safety stop
+    assert all(envelope.check_ranges(e.envelope, [float(v) for v in q]) is None for q in outs)
+    assert outs[0][1] == pytest.approx(hi[1], abs=STAND_UP_SPEED * DT + 1e-9)
+
+
 def driver_status(owner: str = "gait", holds: int = 0, **reasons: int) -> dict:
     return {"t": 0.0, "poll_rate": 80.0, "polls": 1, "applied": 1, "accepted": 1,
             "rejected": 0, "refused": 0, "reasons": reasons, "holds": holds,

@@ -186,6 +186,11 @@ class GaitEngine:
         if q0 is None or not np.all(np.isfinite(q0)):
             self.stand_up = [nominal]
             return
+        # A leg standing past its safe range (pushed there, folded for transport) starts
+        # from the nearest safe angle: the driver refuses any goal outside the ranges, so
+        # a stand-up from there could never begin.
+        lo, hi = np.asarray(self.envelope.ranges, dtype=float).T
+        q0 = np.clip(q0, lo, hi)
         span = float(np.max(np.abs(nominal - q0)))
         n = max(1, math.ceil(span / STAND_UP_SPEED / self.period))
         self.stand_up = [q0 + (nominal - q0) * (k / n) for k in range(1, n + 1)]
