@@ -449,6 +449,27 @@ def test_a_recovery_that_does_not_settle_is_tried_again_then_handed_back() -> No
     assert w.has_query("set_nominal")  # handed back: the hand-over itself did not fail
 
 
+def test_a_later_attempt_catches_a_changed_offset_up_at_the_stream_speed() -> None:
+    """Attempt 1 lifts the slipping leg (no load kept on it); attempt 2 keeps every leg
+    down, so that leg's carried load returns: it comes back at the stream's speed, not in
+    one step (World checks the speed of every command)."""
+    w = World()
+    load = np.tile([0.0, 0.15, -0.15], 6)
+    w.state(violations=("slip.front_right",))
+    w.pause_ok()
+    w.answer("acquire", {"owner": "stabiliser", "granted": True, "reason": "granted",
+                         "goal": [float(v) for v in Q0 + load],
+                         "position": [float(v) for v in Q0]})
+    w.advance(0.1)
+    w.state(violations=("roll",), seq=8)  # the foot has stopped; the body is still tilted
+    w.advance(0.2 + pol.BODY_SETTLE_S + 0.05)
+    assert sum(e["event"] == "executing" for e in w.events) == 2
+    w.stream()
+    last = np.asarray(w.commands[-1].position).reshape(6, 3)
+    np.testing.assert_allclose(last[1] - Q0.reshape(6, 3)[1], 0.01 + load.reshape(6, 3)[1],
+                               atol=1e-9)  # caught up before the stream ended
+
+
 def test_off_only_observes() -> None:
     w = World(off=True)
     w.state(violations=("slip.front_left",))

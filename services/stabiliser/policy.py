@@ -241,6 +241,7 @@ class Episode:
     # the acquire reply's goals the servos hold and their positions (common/compliance)
     held: tuple[np.ndarray, np.ndarray] | None = None
     carried: np.ndarray = field(default_factory=lambda: np.zeros(18))
+    last: np.ndarray | None = None  # the last goal streamed in this recovery
 
 
 class StabiliserPolicy:
@@ -545,22 +546,33 @@ class StabiliserPolicy:
         if not ep.owned:  # never without the servos (the policy's invariant)
             return self._fail("stream", "streaming without the servos", now)
         n = len(ep.samples)
-        due = min(n - 1, int(math.floor((now - ep.t0) * self.rate + 1e-9)))
+        tick = int(math.floor((now - ep.t0) * self.rate + 1e-9))
+        due = min(n - 1, tick)
         out: list[Action] = []
-        if due >= ep.sent:
-            q = [float(v) for v in compliance.apply(ep.samples[due], ep.carried,
-                                                    self.range_lo, self.range_hi)]
+        caught_up = False
+        if tick >= ep.sent:
+            target = compliance.apply(ep.samples[due], ep.carried, self.range_lo,
+                                      self.range_hi)
+            # A later stream of the same recovery (another attempt, the re-placing)
+            # starts where the last one left the servos: an offset that changed between
+            # them is caught up at the stream's speed, never in one step.
+            step = self.speed(self.model) / self.rate
+            qa = target if ep.last is None else ep.last + np.clip(target - ep.last, -step,
+                                                                   step)
+            q = [float(v) for v in qa]
             bad = envelope.check_pose(self.env, q)
             if bad is not None:
                 return self._fail("stream", f"a recovery sample leaves the safety envelope: "
                                   f"{bad.text}", now)
             self.seq += 1
-            out.append(Command(tuple(q), ep.t0 + due / self.rate, self.seq))
-            ep.sent = due + 1
+            out.append(Command(tuple(q), ep.t0 + tick / self.rate, self.seq))
+            ep.sent = tick + 1
+            ep.last = qa
+            caught_up = ep.sent >= n and bool(np.allclose(qa, target, atol=1e-12))
             if not ep.first_sent:
                 ep.first_sent = True
                 out.append(self._executing(now))
-        if ep.sent >= n:
+        if caught_up:
             out += self._stream_done(now)
         return out
 
@@ -653,7 +665,8 @@ class StabiliserPolicy:
             self.ep = Episode(state=state, rx=now,
                               trigger=analyse(self.model, state["violations"]),
                               first_rx=ep.first_rx, attempt=ep.attempt + 1, gait=ep.gait,
-                              paused_t=now, acquired_t=now, owned=True, held=ep.held)
+                              paused_t=now, acquired_t=now, owned=True, held=ep.held,
+                              last=ep.last)
             self.phase = Phase.READY
             self.deadline = now + PLAN_WAIT_S
             return [Log("warning", f"not stable within {settle:.1f} s of the last command: "
