@@ -465,6 +465,9 @@ def test_a_later_attempt_catches_a_changed_offset_up_at_the_stream_speed() -> No
     w.advance(0.2 + pol.BODY_SETTLE_S + 0.05)
     assert sum(e["event"] == "executing" for e in w.events) == 2
     w.stream()
+    q = np.asarray([c.position for c in w.commands])
+    step = pol.StabiliserPolicy.speed(MODEL) / pol.COMMAND_RATE
+    assert np.max(np.abs(np.diff(q, axis=0))) <= step + 1e-9  # across the attempts too
     last = np.asarray(w.commands[-1].position).reshape(6, 3)
     np.testing.assert_allclose(last[1] - Q0.reshape(6, 3)[1], 0.01 + load.reshape(6, 3)[1],
                                atol=1e-9)  # caught up before the stream ended
