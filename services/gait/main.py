@@ -239,9 +239,13 @@ def main(argv: list[str]) -> int:
                 cmd_pub.put(msg.SERVO_CMD.encode(position=[float(v) for v in ahead[0]],
                                                  t=next_t, seq=seq, source=SELF))
                 sent = time.monotonic()
-            joints = engine.tick(now)  # for the next deadline
-            ahead = None if joints is None else (joints, engine.stream)
+            # the status of what just went out (its stance is what the monitor takes for
+            # the support legs), before the next tick is computed
             status = engine.status(now)
+            # for the next deadline: the engine's clock is the time its goal goes out (its
+            # leg odometry pairs the stance it commands with the servo states that follow)
+            joints = engine.tick(next_t + period)
+            ahead = None if joints is None else (joints, engine.stream)
             lines = engine.take_notes()
             measured = (newest[0], newest[1])
         status_pub.put(msg.GAIT_STATUS.encode(**status))
