@@ -209,3 +209,11 @@ class CubicSpline:
         return self._at(t, 2)
 
     __call__ = position
+
+
+def limit_step(previous: np.ndarray | None, joints: np.ndarray, max_step: float) -> np.ndarray:
+    """``joints`` moved no further than ``max_step`` (rad) per joint from ``previous``
+    (None: ``joints`` as they are) — a stream catching up with a target at its speed."""
+    if previous is None:
+        return joints
+    return previous + np.clip(joints - previous, -max_step, max_step)

@@ -14,6 +14,7 @@ from common import messages as msg
 from common.compliance import RAMP_S
 from common.kinematics import nominal_joints
 from common.model import RobotModel, load_model
+from common.trajectory import limit_step
 from services.gait.engine import (
     OWNER_RENEW_S,
     SENSING_GRACE_S,
@@ -22,7 +23,6 @@ from services.gait.engine import (
     STEP_FRACTION,
     VELOCITY_TIMEOUT_S,
     GaitEngine,
-    limit_step,
     servo_alarms,
 )
 from services.gait.generator import GaitGenerator

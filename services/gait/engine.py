@@ -67,6 +67,7 @@ from common import compliance, envelope, roles
 from common import messages as msg
 from common.kinematics import ik_body, tips_in_body
 from common.model import RobotModel
+from common.trajectory import limit_step
 from services.gait.body_planner import PathBlocked
 from services.gait.generator import GaitGenerator
 from services.gait.odometry import LegOdometry
@@ -98,11 +99,6 @@ DRIVER_REFUSALS = ("range", "collision", "slew", "speed")
 STEP_FRACTION = 0.9
 
 
-def limit_step(previous: np.ndarray | None, joints: np.ndarray, max_step: float) -> np.ndarray:
-    """``joints`` moved no further than ``max_step`` (rad) per joint from ``previous``."""
-    if previous is None:
-        return joints
-    return previous + np.clip(joints - previous, -max_step, max_step)
 # The AX alarms among the monitor's servo violations (common.messages.AX_ERROR_BITS).
 _ALARM = re.compile(r"^servo\.\d+\.(overload|overheating|input_voltage)$")
 SERVOS = ("owned", "not_owned", "unconfirmed")

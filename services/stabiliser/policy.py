@@ -65,6 +65,7 @@ import numpy as np
 
 from common import compliance, envelope
 from common.model import LEG_NAMES, RobotModel
+from common.trajectory import limit_step
 from services.stabiliser.plans import Recovery
 
 NAME = "stabiliser"
@@ -557,8 +558,7 @@ class StabiliserPolicy:
             # starts where the last one left the servos: an offset that changed between
             # them is caught up at the stream's speed, never in one step.
             step = self.speed(self.model) / self.rate
-            qa = target if ep.last is None else ep.last + np.clip(target - ep.last, -step,
-                                                                   step)
+            qa = limit_step(ep.last, target, step)
             q = [float(v) for v in qa]
             bad = envelope.check_pose(self.env, q)
             if bad is not None:
