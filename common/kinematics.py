@@ -55,6 +55,8 @@ class LegGeometry:
     sin_yaw: np.ndarray
     lower: np.ndarray  # (18,) joint limits
     upper: np.ndarray
+    safe_lower: np.ndarray  # (18,) the driver's safe ranges (inside the limits)
+    safe_upper: np.ndarray
     mount_yaw_list: tuple[float, ...]  # the same as floats, for one state at a time
     mount_xyz_list: tuple[tuple[float, float, float], ...]
 
@@ -62,6 +64,7 @@ class LegGeometry:
     def of(cls, model: RobotModel) -> LegGeometry:
         yaw = np.asarray(model.mount_yaw, dtype=float)
         lim = np.asarray(model.joint_limits, dtype=float)
+        safe = np.asarray(model.safety.joint_ranges, dtype=float)
         return cls(
             coxa=model.links.coxa,
             femur=model.links.femur,
@@ -72,6 +75,8 @@ class LegGeometry:
             sin_yaw=np.sin(yaw),
             lower=lim[:, 0].copy(),
             upper=lim[:, 1].copy(),
+            safe_lower=safe[:, 0].copy(),
+            safe_upper=safe[:, 1].copy(),
             mount_yaw_list=tuple(float(v) for v in yaw),
             mount_xyz_list=tuple((float(x), float(y), float(z)) for x, y, z in model.mount_xyz),
         )
@@ -255,11 +260,14 @@ class Unreachable(ValueError):
         self.legs = legs
 
 
-def ik_leg_frame(model: RobotModel, p_leg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ik_leg_frame(model: RobotModel, p_leg: np.ndarray,
+                 safe: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Analytic IK for tips in the leg frames (..., 6, 3) → (joints (..., 18), ok (..., 6)).
 
     ``ok`` is False for a leg whose target is out of reach or whose solution breaks a
-    joint limit; its joints are then NaN (never clipped silently).
+    joint limit; its joints are then NaN (never clipped silently). With ``safe`` the
+    limits are the driver's safe ranges (``model.safety.joint_ranges``): a solution the
+    driver would refuse as a goal is no solution for a planner that sends it.
     """
     g = geometry(model)
     p = np.asarray(p_leg, dtype=float)
@@ -273,17 +281,19 @@ def ik_leg_frame(model: RobotModel, p_leg: np.ndarray) -> tuple[np.ndarray, np.n
     theta_f = np.arctan2(z, r) - np.arctan2(g.tibia * np.sin(theta_t),
                                             g.femur + g.tibia * np.cos(theta_t))
     q = np.stack([theta_c, theta_f, theta_t], axis=-1)  # (..., 6, 3)
-    lo = g.lower.reshape(N_LEGS, 3)
-    hi = g.upper.reshape(N_LEGS, 3)
+    lo = (g.safe_lower if safe else g.lower).reshape(N_LEGS, 3)
+    hi = (g.safe_upper if safe else g.upper).reshape(N_LEGS, 3)
     within = np.all((q >= lo - 1e-12) & (q <= hi + 1e-12), axis=-1)
     ok = reachable & within
     q = np.where(ok[..., None], q, np.nan)
     return q.reshape(*q.shape[:-2], 3 * N_LEGS), ok
 
 
-def ik_body(model: RobotModel, tips_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Analytic IK for tips in B (..., 6, 3) → (joints (..., 18), ok (..., 6))."""
-    return ik_leg_frame(model, body_to_leg(model, tips_body))
+def ik_body(model: RobotModel, tips_body: np.ndarray,
+            safe: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic IK for tips in B (..., 6, 3) → (joints (..., 18), ok (..., 6)); ``safe``
+    as in :func:`ik_leg_frame`."""
+    return ik_leg_frame(model, body_to_leg(model, tips_body), safe)
 
 
 def ik_body_strict(model: RobotModel, tips_body: np.ndarray) -> np.ndarray:

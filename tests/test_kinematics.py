@@ -160,6 +160,19 @@ def test_fk_of_ik_recovers_tips(case: tuple[str, np.ndarray]) -> None:
     assert not np.isnan(q.reshape(6, 3)[ok]).any()
 
 
+@given(reachable_tips())
+def test_safe_ik_is_the_ik_inside_the_drivers_safe_ranges(case: tuple[str, np.ndarray]) -> None:
+    robot, tips = case
+    model = MODELS[robot]
+    q, ok = ik_body(model, tips)
+    qs, oks = ik_body(model, tips, safe=True)
+    lo, hi = np.asarray(model.safety.joint_ranges).T
+    inside = np.all(((q >= lo - 1e-12) & (q <= hi + 1e-12)).reshape(6, 3), axis=1)
+    assert np.array_equal(oks, ok & inside)
+    assert np.array_equal(qs[np.repeat(oks, 3)], q[np.repeat(oks, 3)])
+    assert np.all(np.isnan(qs.reshape(6, 3)[~oks]))
+
+
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_unreachable_reported_per_leg(robot: str) -> None:
     model = MODELS[robot]

@@ -275,3 +275,28 @@ def test_terrain_walk_is_scored_on_the_truth() -> None:
                    "pitch_target_deg": 9.2}])
     assert "slope:20" in text and "6.0° (≤ 9.2°)" in text
     assert np.isfinite(r["sigma_roll_imu_deg"])
+
+
+@pytest.mark.parametrize("robot", ["phantomx", "phantomx_long"])
+@pytest.mark.parametrize("slope_deg", [-25.0, 20.0, 25.0])
+def test_the_gaits_goals_on_a_steep_slope_stay_inside_the_drivers_safe_ranges(
+        robot: str, slope_deg: float) -> None:
+    # The driver refuses a goal outside its safe ranges and the gait then stops itself:
+    # the footholds, the sinking stance and the tilt must be planned inside them, not
+    # inside the servos' wider ±150°.
+    import numpy as np
+
+    model = load_model(robot)
+    lo, hi = np.asarray(model.safety.joint_ranges).T
+    gen = _terrain_gait(model)
+    for _ in range(30):
+        gen.observe_ground(_slope_tips(model, slope_deg), (0.0, 0.0, 0.0), [True] * 6)
+    gen.set_goal(3.0, 0.0)
+    worst = 0.0
+    for _ in range(600):
+        out = gen.tick(0.02)
+        worst = max(worst, float(np.max(np.maximum(out.joints - hi, lo - out.joints))))
+        gen.observe_ground(_slope_tips(model, slope_deg, float(gen.tilt[1])),
+                           (0.0, float(gen.tilt[1]), 0.0), out.stance)
+    assert worst <= 1e-9, f"{math.degrees(worst):.2f}° outside a safe range"
+    assert gen.odometry[0] > 1.0  # and it walks on

@@ -123,7 +123,7 @@ def validate_nominal(model: RobotModel, joints: list[float], walk_on: bool = Fal
     tips = tips_in_body(model, q)
     if np.any(tips[:, 2] > -0.01):
         raise msg.MessageError("joints: a tip is not below the body (not a standing stance)")
-    _, ok = ik_body(model, tips)
+    _, ok = ik_body(model, tips, safe=True)
     if not np.all(ok):
         raise msg.MessageError(f"joints: legs {np.flatnonzero(~ok).tolist()} not reachable by IK")
     return q

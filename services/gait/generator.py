@@ -141,7 +141,7 @@ class GaitGenerator:
         if self.joints is not None:
             q0 = np.asarray(self.joints, dtype=float).reshape(18)
         else:
-            nominal_q, ok = ik_body(self.model, o)
+            nominal_q, ok = ik_body(self.model, o, safe=True)
             if not np.all(ok):
                 raise ValueError("nominal tips unreachable")
             q0 = nominal_q
@@ -267,7 +267,7 @@ class GaitGenerator:
 
     def _unreachable(self, lo: np.ndarray, hi: np.ndarray, h: float) -> list[int]:
         """Legs whose stance rectangle or swings between its edge points the IK rejects."""
-        _, ok = ik_body(self.model, reach_probes(self.nominal, lo, hi, h))
+        _, ok = ik_body(self.model, reach_probes(self.nominal, lo, hi, h), safe=True)
         return [int(i) for i in np.flatnonzero(~np.all(ok, axis=0))]
 
     def _velocity_scale(self, d: np.ndarray) -> float:
@@ -554,7 +554,8 @@ class GaitGenerator:
         stance = self.stance
         trial = self.tips.copy()
         trial[stance] = trial[stance] @ turn.T
-        if not np.all(np.asarray(ik_body(self.model, posed_tips(trial, self.pose))[1])[stance]):
+        ok = np.asarray(ik_body(self.model, posed_tips(trial, self.pose), safe=True)[1])
+        if not np.all(ok[stance]):
             return
         self.tips = trial
         self.tilt = new
@@ -592,7 +593,7 @@ class GaitGenerator:
                                        np.column_stack([corners, zc])]))
         probe = np.repeat(self.tips[None, None], len(rows), axis=0).repeat(len(rows[0]), axis=1)
         probe[:, :, i] = np.stack(rows)
-        ok = np.asarray(ik_body(self.model, probe.reshape(-1, N_LEGS, 3))[1])
+        ok = np.asarray(ik_body(self.model, probe.reshape(-1, N_LEGS, 3), safe=True)[1])
         fits = np.all(ok[:, i].reshape(len(rows), -1), axis=1)
         best = int(np.argmax(fits)) if np.any(fits) else len(cands) - 1
         target, h = cands[best]
@@ -769,7 +770,7 @@ class GaitGenerator:
             trial = self.tips.copy()
             trial[sink, 2] = np.clip(trial[sink, 2] - dz, self.box_lo[sink, 2],
                                      self.box_hi[sink, 2])
-            ok = np.asarray(ik_body(self.model, trial)[1])
+            ok = np.asarray(ik_body(self.model, trial, safe=True)[1])
             self.tips[sink & ok] = trial[sink & ok]
         self.phase = new_phase
 
@@ -795,7 +796,7 @@ class GaitGenerator:
 
     def _output(self) -> GaitOutput:
         tips = posed_tips(self.tips, self.pose)
-        q, ok = ik_body(self.model, tips)
+        q, ok = ik_body(self.model, tips, safe=True)
         ok = np.asarray(ok)
         bad = [int(i) for i in np.flatnonzero(~ok)]
         if bad:

@@ -6,8 +6,8 @@
 
 Defaults per platform (:func:`default_params`), inside the tip boxes of eq. 9.2 / 9.6
 minus the 20 mm critical band of eq. 6.8 and limited by what the legs reach (checked
-with ``ik_body``; the tibia limit of ±150° bounds the step height on the short leg and
-the stretched leg bounds the long one's stride):
+with ``ik_body`` inside the driver's safe ranges; the tibia's −150° bounds the step
+height on the short leg and the stretched leg bounds the long one's stride):
 
 =============== ====== ======= ====== ===== ======= ======= ===========================
 platform        stride lateral height swing tripod  ripple  wave (cycle = swing/(1−β))
