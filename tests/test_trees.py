@@ -265,3 +265,19 @@ def test_cli_build_then_info(tmp_path, capsys) -> None:
     assert all(trees.nodes_of(k).size >= 60 for k in range(2))
     assert trees_cli.main(["info", str(out)]) == 0
     assert "-5.0" in capsys.readouterr().out
+
+
+def test_cli_build_skips_the_slopes_the_legs_cannot_level_like_the_service(
+        tmp_path, capsys) -> None:
+    # The long legs cannot reach c_init on a -20° slope: the service builds the rest, and
+    # so does the command, naming what it left out.
+    out = tmp_path / "long.npz"
+    argv = ["build", "--robot", "phantomx_long", "--inclinations", "-20,0", "--nodes", "40",
+            "--roots", "2", "--out", str(out), "--quiet"]
+    assert trees_cli.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "no trees for roll +0°, pitch -20°" in err
+    long = load_model("phantomx_long")
+    assert tr.load(out, long).meta["inclinations_deg"] == [[0.0, 0.0]]
+    assert trees_cli.main(argv[:4] + ["-20", *argv[5:]]) == 2
+    assert "no inclination has a reachable c_init" in capsys.readouterr().err

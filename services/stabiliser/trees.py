@@ -724,6 +724,23 @@ def default_tree_path(robot: str) -> Path:
     return root / "trees" / f"{robot}.npz"
 
 
+def reachable_inclinations(model: RobotModel, inclinations: Sequence[tuple[float, float]],
+                           warn: Any) -> list[tuple[float, float]]:
+    """The (roll, pitch) pairs, degrees, whose c_init the legs reach (the long legs cannot
+    level the body on every slope); ``warn(fmt, roll, pitch, why)`` for each other one.
+    Raises :class:`TreeBuildError` when none is left."""
+    out = []
+    for r, b in inclinations:
+        try:
+            c_init(model, math.radians(r), math.radians(b))
+            out.append((r, b))
+        except ValueError as exc:
+            warn("no trees for roll %+.0f°, pitch %+.0f°: %s", r, b, exc)
+    if not out:
+        raise TreeBuildError("no inclination has a reachable c_init")
+    return out
+
+
 def load_or_build(model: RobotModel, path: Path | None, pitches_deg: Sequence[float],
                   nodes: int, log: Any) -> TreeSet:
     """The stabiliser's trees: ``path`` (explicit: it must be a valid file for ``model``),
@@ -740,15 +757,8 @@ def load_or_build(model: RobotModel, path: Path | None, pitches_deg: Sequence[fl
             log.warning("%s; rebuilding the cached trees", exc)
     elif explicit:
         raise TreeFileError(f"{path}: no such tree file")
-    reachable = []
-    for b in pitches_deg:
-        try:  # c_init(β) must exist: the long legs cannot level the body on every slope
-            c_init(model, 0.0, math.radians(b))
-            reachable.append(b)
-        except ValueError as exc:
-            log.warning("no trees for a %+.0f° slope: %s", b, exc)
-    if not reachable:
-        raise TreeBuildError("no inclination has a reachable c_init")
+    reachable = [b for _, b in reachable_inclinations(
+        model, [(0.0, b) for b in pitches_deg], log.warning)]
     log.info("building RRT* trees for %s (%d inclinations × %d nodes) into %s", model.name,
              len(reachable), nodes, path)
     trees = build_trees(model, stability_validity(model),

@@ -81,7 +81,14 @@ def _build(args: argparse.Namespace) -> int:
         params_kw["range"] = args.range
     params = tr.TreeParams(**params_kw)
     params.validate()
-    incl = [(math.radians(r), math.radians(p)) for r in args.roll for p in args.inclinations]
+    try:
+        deg = tr.reachable_inclinations(
+            model, [(r, p) for r in args.roll for p in args.inclinations],
+            lambda fmt, *a: print("warning: " + fmt % a, file=sys.stderr))
+    except tr.TreeBuildError as exc:
+        print(f"hexapod trees build: {exc}", file=sys.stderr)
+        return 2
+    incl = [(math.radians(r), math.radians(p)) for r, p in deg]
     out = args.out or tr.default_tree_path(model.name)
     print(f"building RRT* trees for {model.name}: {len(incl)} inclinations × "
           f"{params.nodes} nodes, seed {args.seed}", file=sys.stderr)
