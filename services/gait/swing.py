@@ -21,6 +21,7 @@ Pure numpy, no I/O.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -138,13 +139,26 @@ def swing_samples(start: ArrayLike, target: ArrayLike, lift: float, n: int = 9
     vertical spline of eq. 2.20–2.22, sampled evenly in time (what a reach check walks)."""
     p0 = np.asarray(start, dtype=float)
     p1 = np.asarray(target, dtype=float)
-    s = np.linspace(0.0, 1.0, n)
-    sh = 3 * s**2 - 2 * s**3
+    sh, zb = _swing_basis(n)
     apex = max(p0[2], p1[2]) + lift
     out = np.empty((n, 3))
     out[:, :2] = p0[:2] + sh[:, None] * (p1[:2] - p0[:2])
-    out[:, 2] = CubicSpline([0.0, 0.5, 1.0], [p0[2], apex, p1[2]]).position(s)
+    out[:, 2] = zb @ np.array([p0[2], apex, p1[2]])
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _swing_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The even samples' weights (n,) of the horizontal cubic and (n, 3) of the vertical
+    spline's three knot heights: with its knot times and zero end velocities fixed the
+    spline is linear in the heights, so the terrain footholds' candidate swings (fifteen
+    per swing leg and tick) cost a product each, not a spline."""
+    s = np.linspace(0.0, 1.0, n)
+    sh = 3 * s**2 - 2 * s**3
+    zb = CubicSpline([0.0, 0.5, 1.0], np.eye(3)).position(s)
+    sh.flags.writeable = False
+    zb.flags.writeable = False
+    return sh, zb
 
 
 def reach_probes(nominal: np.ndarray, lo: np.ndarray, hi: np.ndarray, height: float
