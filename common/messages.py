@@ -542,6 +542,9 @@ STATE = Schema(
         "quat": (f_floats(4, -1.0001, 1.0001), OPT),
         "slip": (f_floats(N_LEGS, 0.0, 100.0), OPT),  # support feet's speed over ground, m/s
         "relaxed": (F_STRS, OPT),  # constraints deliberately relaxed (steep slope pitch)
+        # The deliberate (roll, pitch) the orientation limits were taken about, rad: the
+        # gait's tilt on a steep slope (zero: none). A recovery aims the body at it.
+        "tilt": (f_floats(2, -ANGLE, ANGLE), OPT),
         "nesm": (f_num(-10.0, 10.0), OPT),
         "servo_seq": (F_SEQ, OPT),  # the servo state this state was made from
         "latency_s": (F_SECONDS, OPT),  # servo state received → state published
@@ -646,6 +649,10 @@ GAIT_CONTROL = Schema(
         # With set_nominal: legs to lift first when walking resumes (a foot that slipped
         # steps off the ground it slipped on instead of bearing load there again).
         "swing_first": (f_list(f_int(0, N_LEGS - 1), N_LEGS), OPT),
+        # With set_nominal: the body stands tilted by this (roll, pitch) about level, rad
+        # (a recovery on a steep slope aims at the tilt the monitor relaxes about); the
+        # gait's own tilt starts there. Default: level.
+        "tilt": (f_floats(2, -0.5, 0.5), OPT),
         # With pose: body offsets within the constraints.
         "height": (f_num(-0.2, 0.2), OPT),  # m
         "roll": (f_num(-0.5, 0.5), OPT),  # rad

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -158,6 +159,22 @@ def test_hand_over_pause_set_nominal_resume() -> None:
         e.on_control({"op": "set_nominal", "joints": [0.0] * 18}, t)
     e.on_control({"op": "resume"}, t)
     assert e.generator.mode == "walking" and e.owner is None
+
+
+def test_hand_back_with_a_tilt_starts_the_gaits_tilt_there_and_refuses_too_much() -> None:
+    e = make()
+    t = walking(e)
+    e.on_control({"op": "pause", "owner": "stabiliser"}, t)
+    q = [float(v) for v in nominal_joints(MODEL)]
+    tilt = MODEL.terrain.least_tilt(math.radians(20.0), 0.0)
+    e.on_control({"op": "set_nominal", "joints": q, "nominal": q, "tilt": list(tilt)}, t)
+    assert e.generator.tilt.tolist() == pytest.approx(list(tilt))
+    max_pitch, _ = MODEL.terrain.max_tilt
+    with pytest.raises(msg.MessageError, match="beyond the model's largest deliberate tilt"):
+        e.on_control({"op": "set_nominal", "joints": q, "tilt": [0.0, -max_pitch - 0.01]}, t)
+    assert e.generator.tilt.tolist() == pytest.approx(list(tilt))  # the refused one: nothing
+    e.on_control({"op": "set_nominal", "joints": q, "nominal": q}, t)
+    assert e.generator.tilt.tolist() == [0.0, 0.0]  # without: the stance stands level
 
 
 def test_hand_back_with_swing_first_lifts_that_leg_first() -> None:

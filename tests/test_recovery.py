@@ -316,3 +316,43 @@ def test_a_lost_leg_keeps_its_joints_while_the_others_recover(robot: str) -> Non
     assert back.placed == [3] and back.cls == "stable"
     np.testing.assert_allclose(tips_in_body(model, back.final)[3, :2], nominal[3, :2],
                                atol=1e-6)
+
+
+def test_on_a_steep_slope_the_body_recovers_to_the_deliberate_tilt_not_level() -> None:
+    # 20° up: the gait walks with the body nose-up by the least tilt (7.2°) and the monitor
+    # takes the orientation limits about it. Rolled by 3.5° with the feet at the ends of
+    # their strides, a level body cannot be reached over those feet; the tilted one can.
+    from common.kinematics import ik_body, tips_in_body
+    from common.rotations import rpy_to_matrix
+    from services.stabiliser.body import plan_body_recovery
+
+    model = load_model("phantomx")
+    slope = math.radians(20.0)
+    tilt = model.terrain.least_tilt(slope, 0.0)
+    assert tilt[1] == pytest.approx(math.radians(-7.2))
+    tips_l = np.asarray(model.nominal_tips, dtype=float).copy()
+    tips_l[[0, 3, 4], 0] += 0.03
+    tips_l[[1, 2, 5], 0] -= 0.03
+    tips_l[:, 2] = -0.095 + math.tan(slope) * tips_l[:, 0]
+    rpy = (tilt[0] + math.radians(3.5), tilt[1], 0.0)
+    q, ok = ik_body(model, tips_l @ np.asarray(rpy_to_matrix(rpy)), safe=True)
+    assert ok.all()
+    sup = np.ones(6, dtype=bool)
+    assert stability.classify(model, q, rpy, sup, tilt=tilt).cls == "critical"
+    nominal = tips_in_body(model, treelib.c_init(model, -tilt[0], -slope - tilt[1]))
+    why: list[str] = []
+    assert plan_body_recovery(model, q, rpy, sup, nominal, 4.0, 50.0, why) is None
+    assert any("cannot hold" in w or "cannot reach" in w for w in why)
+    rec = plan_body_recovery(model, q, rpy, sup, nominal, 4.0, 50.0, tilt=tilt)
+    assert rec is not None and rec.cls == "stable"
+    # The support feet stay where they stand in the world: at the end they are at
+    # R_tᵀ (p_L − shift), the body at the tilt; placed feet end on the slope.
+    r_t = np.asarray(rpy_to_matrix((tilt[0], tilt[1], 0.0)))
+    final = tips_in_body(model, rec.final)
+    kept = np.ones(6, dtype=bool)
+    kept[rec.placed] = False
+    np.testing.assert_allclose(final[kept], ((tips_l - rec.shift) @ r_t)[kept], atol=1e-6)
+    world = final @ r_t.T + rec.shift
+    np.testing.assert_allclose(world[:, 2], -0.095 + math.tan(slope) * world[:, 0], atol=2e-3)
+    assert stability.classify(model, rec.final, (tilt[0], tilt[1], 0.0), sup,
+                              tilt=tilt).cls == "stable"

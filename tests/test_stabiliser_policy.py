@@ -709,3 +709,44 @@ def test_fuzzed_states_with_the_real_planners(recoveries: TreeRecoveries, sigma:
     if w.has_query("acquire"):
         w.acquire_ok()
     w.advance(6.0, step=0.02)
+
+
+def test_on_a_steep_slope_the_recovery_keeps_the_gaits_tilt_and_hands_it_back(
+        recoveries: TreeRecoveries) -> None:
+    # The state says the orientation limits are taken about the gait's tilt (7.2° nose up
+    # on 20°): the recovery turns the body to that tilt, not level, and the gait is told
+    # it stands at it (set_nominal tilt), with c_init of the slope as the tilted body sees it.
+    slope = math.radians(20.0)
+    tilt = MODEL.terrain.least_tilt(slope, 0.0)
+    tips_l = np.asarray(MODEL.nominal_tips, dtype=float).copy()
+    tips_l[[0, 3, 4], 0] += 0.03
+    tips_l[[1, 2, 5], 0] -= 0.03
+    tips_l[:, 2] = -0.095 + math.tan(slope) * tips_l[:, 0]
+    rpy = (tilt[0] + math.radians(3.5), tilt[1], 0.0)
+    q, ok = ik_body(MODEL, tips_l @ np.asarray(rpy_to_matrix(rpy)), safe=True)
+    assert ok.all()
+    w = World(recoveries=recoveries)
+    m = state(joints=q, violations=("orientation.roll",), rpy=rpy)
+    m["tilt"] = list(tilt)
+    m["relaxed"] = ["orientation.pitch"]
+    w.take(w.p.on_state(msg.STATE.check(m), w.now, w.now))
+    w.tick()
+    w.pause_ok()
+    w.acquire_ok()
+    w.stream()
+    ex = next(e for e in w.events if e["event"] == "executing")
+    assert ex["execution"] == "body"
+    qs = np.array([c.position for c in w.commands])
+    fin = stability.classify(MODEL, qs[-1], (tilt[0], tilt[1], 0.0), np.ones(6, dtype=bool),
+                             tilt=tilt)
+    assert fin.cls == "stable"
+    w.state(cls="stable", seq=8, joints=qs[-1])
+    w.release_ok()
+    q_nom = w.query("set_nominal").fields
+    assert q_nom["tilt"] == pytest.approx(list(tilt))
+    incl = recoveries.inclination(m)
+    assert incl == pytest.approx((0.0, -slope), abs=math.radians(1.0))
+    np.testing.assert_allclose(q_nom["nominal"],
+                               treelib.c_init(MODEL, incl[0] - tilt[0], incl[1] - tilt[1]),
+                               atol=1e-9)
+    msg.GAIT_CONTROL.check(q_nom)

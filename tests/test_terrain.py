@@ -98,6 +98,9 @@ def test_the_gaits_tilt_relaxes_the_orientation_bound(pitch: float, tilt, cls: s
     s = _monitor_state(pitch, tilt)
     assert s["class"] == cls, s["violations"]
     assert s["relaxed"] == relaxed
+    # the tilt the bound was taken about, capped, for a recovery to aim at
+    want = 0.0 if tilt is None else max(tilt[1], -12.2) * DEG
+    assert s["tilt"] == pytest.approx([0.0, want], abs=1e-9)
     assert s["rpy"][1] == pytest.approx(pitch * DEG, abs=1e-9)  # the measured pitch
     if cls == "unstable":
         assert "orientation.pitch" in s["violations"]
@@ -105,7 +108,7 @@ def test_the_gaits_tilt_relaxes_the_orientation_bound(pitch: float, tilt, cls: s
 
 def test_a_stale_gait_status_relaxes_nothing() -> None:
     s = _monitor_state(-7.0, (0.0, -7.2), status_age=1.0)
-    assert s["class"] == "unstable" and s["relaxed"] == []
+    assert s["class"] == "unstable" and s["relaxed"] == [] and s["tilt"] == [0.0, 0.0]
 
 
 # --- the gait: the least tilt, touchdowns and the foothold memory --------------------------

@@ -255,10 +255,19 @@ class GaitEngine:
             if g.mode != "paused":
                 raise msg.MessageError("set_nominal: pause the gait first")
             nominal = m.get("nominal")
+            tilt = m.get("tilt")
+            if tilt is not None:
+                max_pitch, max_roll = self.model.terrain.max_tilt
+                if abs(tilt[0]) > max_roll + 1e-9 or abs(tilt[1]) > max_pitch + 1e-9:
+                    raise msg.MessageError(
+                        f"tilt: ({math.degrees(tilt[0]):.1f}°, {math.degrees(tilt[1]):.1f}°) "
+                        f"beyond the model's largest deliberate tilt (roll "
+                        f"{math.degrees(max_roll):.1f}°, pitch {math.degrees(max_pitch):.1f}°)")
             g.set_nominal(validate_nominal(self.model, m["joints"], walk_on=nominal is None),
                           None if nominal is None else validate_nominal(self.model, nominal,
                                                                         walk_on=True),
-                          level=m.get("level"), swing_first=m.get("swing_first") or ())
+                          level=m.get("level"), swing_first=m.get("swing_first") or (),
+                          tilt=tilt)
             self.stand_up = []  # it stands where it was told
         elif op == "pose":
             t = g.pose_target

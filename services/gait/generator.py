@@ -314,7 +314,8 @@ class GaitGenerator:
             self._pending_params = params
 
     def set_nominal(self, joints: ArrayLike, nominal: ArrayLike | None = None,
-                    level: bool | None = None, swing_first: Sequence[int] = ()) -> None:
+                    level: bool | None = None, swing_first: Sequence[int] = (),
+                    tilt: Sequence[float] | None = None) -> None:
         """The robot now stands at ``joints`` (e.g. after a recovery), all feet on the
         ground: continue the gait from there, with the tips of ``nominal`` (default: of
         ``joints``) as the nominal stance. Feet away from it are stepped onto it by their
@@ -324,7 +325,8 @@ class GaitGenerator:
         lift-off of the first of these legs, so that it (and the legs that swing with it)
         steps first when walking resumes; the others are then at the start of their stance
         or in a swing of their own, as the schedule has them. The body pose goes back to
-        none: the stance given is the one to walk on."""
+        none: the stance given is the one to walk on. ``tilt``: the (roll, pitch) the
+        body stands tilted by in it (a recovery on a steep slope), default level."""
         q = np.asarray(joints, dtype=float).reshape(18)
         if not np.all(np.isfinite(q)):
             raise ValueError("set_nominal: joints must be finite")
@@ -350,7 +352,9 @@ class GaitGenerator:
         self.pose = self.pose_target = BodyPose()
         self._pose_lift = self._pose_lift_final = math.inf
         self._pose_hold = set()
-        self.tilt = np.zeros(2)  # the stance handed over stands level (the stabiliser's)
+        # the stance handed over stands level, or at the deliberate tilt it was given
+        self.tilt = (np.zeros(2) if tilt is None
+                     else np.array([float(tilt[0]), float(tilt[1])], dtype=float))
 
     def set_pose(self, pose: BodyPose) -> str | None:
         """Move the body to ``pose`` smoothly (services/gait/pose.py), or say why not (it

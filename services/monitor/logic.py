@@ -187,6 +187,7 @@ class StateMonitor:
             "nesm": float(np.clip(c.nesm, -10.0, 10.0)),
             "slip": [float(v) for v in np.clip(slip_speed, 0.0, 100.0)],
             "relaxed": relaxed,
+            "tilt": [float(tilt[0]), float(tilt[1])],
         }
 
     def relaxed_tilt(self, now: float) -> tuple[float, float]:

@@ -96,13 +96,17 @@ def _reachable_leg_path(model: RobotModel, tips: np.ndarray, legs: np.ndarray,
 
 def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
                        support: np.ndarray | list[bool], targets: np.ndarray, v_max: float,
-                       rate_hz: float, why: list[str] | None = None) -> BodyRecovery | None:
+                       rate_hz: float, why: list[str] | None = None,
+                       tilt: Sequence[float] = (0.0, 0.0)) -> BodyRecovery | None:
     """The feet-fixed recovery from the measured state (module docstring), or None.
 
     ``targets``: (6, 3) tips in B of the stance the gait resumes with (c_init(β)); their
     x, y are where placed feet go, onto the estimated ground plane. None when no body
     pose over the current feet is reachable and leaves a stance that is not unstable;
-    ``why`` then collects the reasons, one per candidate pose.
+    ``why`` then collects the reasons, one per candidate pose. ``tilt``: the deliberate
+    (roll, pitch) the monitor takes the orientation limits about (``state.tilt``, the
+    gait's least tilt on a steep slope): "level" is that attitude, and every stance is
+    judged with the limits relaxed by it, as the monitor judges it.
     """
     why = [] if why is None else why
     q = q0 = np.asarray(q, dtype=float).reshape(18)
@@ -118,6 +122,9 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
     if abs(a) > 0.6 or abs(b) > 0.6:  # steeper than ~31°: not a ground we can stand on
         why.append("support feet on a plane steeper than 31°")
         return None
+    relax = (float(tilt[0]), float(tilt[1]))
+    aim = np.array([relax[0], relax[1], 0.0])  # the body's attitude at the end
+    r_t = rpy_to_matrix(tuple(aim))  # B' (the body at the end) → L
     height = -float(np.mean(np.asarray(model.nominal_tips)[:, 2]))
     targets = np.asarray(targets, dtype=float).reshape(N_LEGS, 3)
     # Phase 0: a support foot that slid out of its box, or so far that its leg cannot
@@ -128,7 +135,7 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
     pre_placed: list[int] = []
     lo, hi = _boxes(model, critical=True)
     blo, bhi = _boxes(model, critical=False)
-    level_tips = tips_l - np.array([0.0, 0.0, c + height])
+    level_tips = (tips_l - np.array([0.0, 0.0, c + height])) @ r_t
     reach = np.asarray(ik_body(model, level_tips)[1]).reshape(N_LEGS)
     loose = sup & (~reach | np.any((tips_b < blo) | (tips_b > bhi), axis=1))
     for leg in np.flatnonzero(loose):
@@ -137,7 +144,7 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         if rest.sum() < 3:
             why.append(f"leg {int(leg)} slid: fewer than three other support legs")
             return None
-        hold = stability.classify(model, q, (roll, pitch, 0.0), rest)
+        hold = stability.classify(model, q, (roll, pitch, 0.0), rest, tilt=relax)
         own = f"tip_box.{LEG_NAMES[leg]}."
         if hold.cls == "unstable" and not all(v.startswith(own) for v in hold.violations):
             why.append(f"leg {int(leg)} slid: the others cannot hold the body "
@@ -160,13 +167,12 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         pre_placed.append(int(leg))
     centroid = tips_l[sup, :2].mean(axis=0)
     toward = centroid * min(1.0, MAX_SHIFT / max(float(np.linalg.norm(centroid)), 1e-9))
-    zero = np.zeros(3)
 
     best = None
     for frac in SHIFT_FRACTIONS:
         txy = frac * toward
         t = np.array([txy[0], txy[1], a * txy[0] + b * txy[1] + c + height])
-        body_tips = tips_l - t  # B' = L shifted by t: level body, support feet fixed
+        body_tips = (tips_l - t) @ r_t  # B' = L shifted by t, turned to aim; feet fixed
         q_body, ok = ik_body(model, np.where(sup[:, None], body_tips, tips_b))
         if not np.all(ok[sup]):
             why.append(f"shift {frac}: support legs {np.flatnonzero(sup & ~ok).tolist()} "
@@ -175,13 +181,13 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         q_body = q_body.reshape(N_LEGS, 3)
         q_body[~sup] = q.reshape(N_LEGS, 3)[~sup]  # legs in the air keep their joints
         q_body = q_body.reshape(18)
-        mid = stability.classify(model, q_body, zero, sup)
+        mid = stability.classify(model, q_body, aim, sup, tilt=relax)
         if mid.cls == "unstable":
             why.append(f"shift {frac}: level body unstable: {', '.join(mid.violations)}")
             continue
         # Where placed feet land: their target x, y on the ground plane (in B').
         ground = targets.copy()
-        ground[:, 2] = a * (targets[:, 0] + t[0]) + b * (targets[:, 1] + t[1]) + c - t[2]
+        ground[:, 2] = _ground_z((a, b, c), r_t, t, targets[:, :2])
         # Support tips outside their box, or in the critical band of its x or y faces (a
         # foot that slid), are re-placed. A tip high or low in its box is where the ground
         # is (a slope, a step): it stays.
@@ -194,7 +200,8 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         if not np.all(ok):
             why.append(f"shift {frac}: legs {np.flatnonzero(~ok).tolist()} cannot be put down")
             continue
-        fin = stability.classify(model, q_final, zero, np.ones(N_LEGS, dtype=bool))
+        fin = stability.classify(model, q_final, aim, np.ones(N_LEGS, dtype=bool),
+                                 tilt=relax)
         if fin.cls == "unstable":
             why.append(f"shift {frac}: final stance unstable: {', '.join(fin.violations)}")
             continue
@@ -205,11 +212,11 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         return None
     (_, margin), t, q_body, final_tips, bad, fin = best
 
-    # Phase A: the body turns level and moves by t; support feet stay put in L.
+    # Phase A: the body turns level (to aim) and moves by t; support feet stay put in L.
     way = [q]
     for k in range(1, BODY_STEPS + 1):
         s = k / BODY_STEPS
-        r_s = rpy_to_matrix(((1 - s) * roll, (1 - s) * pitch, 0.0))
+        r_s = rpy_to_matrix(((1 - s) * roll + s * aim[0], (1 - s) * pitch + s * aim[1], 0.0))
         tips_s = (tips_l - s * t) @ r_s  # R_sᵀ (p_L − s·t), row-wise
         qs, ok = ik_body(model, np.where(sup[:, None], tips_s, tips_b))
         if not np.all(ok[sup]):
@@ -243,7 +250,8 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
     for leg in np.flatnonzero(bad):
         rest = down.copy()
         rest[leg] = False
-        if rest.sum() < 3 or stability.classify(model, cur, zero, rest).cls == "unstable":
+        if (rest.sum() < 3
+                or stability.classify(model, cur, aim, rest, tilt=relax).cls == "unstable"):
             notes.append(f"leg {int(leg)} left in its critical band: lifting it is unstable")
             continue
         found = _reachable_leg_path(model, tips_in_body(model, cur), np.array([leg]),
@@ -259,7 +267,7 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
         down[leg] = True
         placed.append(int(leg))
     samples = np.vstack(chunks)
-    final_cls = stability.classify(model, cur, zero, np.ones(N_LEGS, dtype=bool))
+    final_cls = stability.classify(model, cur, aim, np.ones(N_LEGS, dtype=bool), tilt=relax)
     return BodyRecovery(samples=samples, final=cur, shift=t,
                         placed=placed, cls=final_cls.cls, margin=float(final_cls.margin),
                         duration=(len(samples) - 1) / rate_hz, notes=notes)
@@ -268,7 +276,8 @@ def plan_body_recovery(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[
 def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
                 support: np.ndarray | list[bool], targets: np.ndarray, v_max: float,
                 rate_hz: float, unload: Sequence[int], lost: Sequence[int] = (),
-                why: list[str] | None = None) -> BodyRecovery | None:
+                why: list[str] | None = None,
+                tilt: Sequence[float] = (0.0, 0.0)) -> BodyRecovery | None:
     """Unload the feet in ``unload`` (slipping) and put them down again, with the legs in
     ``lost`` left alone (module docstring), or None (``why`` says why).
 
@@ -283,7 +292,8 @@ def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
     A ``lost`` leg is neither support nor moved: its joints stay at ``q`` in every
     sample. The final stance is judged on every other leg, and also on the support legs
     of the measured state (the set the monitor keeps counting while the gait is paused):
-    the body shift is chosen to make both stable where it can.
+    the body shift is chosen to make both stable where it can. ``tilt``: as in
+    :func:`plan_body_recovery`.
     """
     why = [] if why is None else why
     q0 = np.asarray(q, dtype=float).reshape(18)
@@ -296,8 +306,10 @@ def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
         why.append("nothing to unload or put down")
         return None
     roll, pitch = float(rpy[0]), float(rpy[1])
-    tilt = np.array([roll, pitch, 0.0])
-    zero = np.zeros(3)
+    now_rpy = np.array([roll, pitch, 0.0])
+    relax = (float(tilt[0]), float(tilt[1]))
+    aim = np.array([relax[0], relax[1], 0.0])  # the body's attitude at the end
+    r_t = rpy_to_matrix(tuple(aim))  # B' (the body at the end) → L
     r_lb = rpy_to_matrix((roll, pitch, 0.0))  # B → the level frame L (yaw-free)
     tips_l = tips_in_body(model, cur) @ r_lb.T
     plane_legs = sup & ~unl
@@ -340,7 +352,7 @@ def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
 
     # 2. Lift the slipping feet at once if the others hold the body.
     lifted = False
-    if unl.any() and _judge(model, cur, tilt, rest, unl | lost_m)[0]:
+    if unl.any() and _judge(model, cur, now_rpy, rest, unl | lost_m, relax)[0]:
         up = _lift(model, cur, np.flatnonzero(unl), r_lb.T @ np.array([0.0, 0.0, 1.0]),
                    v_max, rate_hz)
         if up is not None:
@@ -361,7 +373,7 @@ def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
         for frac in SHIFT_FRACTIONS:
             txy = frac * toward
             t = np.array([txy[0], txy[1], a * txy[0] + b * txy[1] + c + height])
-            body_tips = tips_l - t
+            body_tips = (tips_l - t) @ r_t
             q_body, ok = ik_body(model, body_tips)
             if not np.all(ok[rest]):
                 why.append(f"shift {frac}: legs {np.flatnonzero(rest & ~ok).tolist()} cannot "
@@ -371,27 +383,26 @@ def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
             # is carried along with its joints as they are.
             carried = unl & ~ok
             q_body = _keep(q_body, cur, lost_m | carried)
-            if unl.any() and not _judge(model, q_body, zero, rest, unl | lost_m)[0]:
+            if unl.any() and not _judge(model, q_body, aim, rest, unl | lost_m, relax)[0]:
                 why.append(f"shift {frac}: the other feet cannot hold the level body")
                 continue
             # The unloaded feet go down at their targets in the level body (x, y of c_init
             # in B'), on the ground plane.
             final_tips = body_tips.copy()
             final_tips[unl, :2] = targets[unl, :2]
-            final_tips[unl, 2] = (a * (targets[unl, 0] + t[0]) + b * (targets[unl, 1] + t[1])
-                                  + c - t[2])
+            final_tips[unl, 2] = _ground_z((a, b, c), r_t, t, targets[unl, :2])
             q_final, ok = ik_body(model, final_tips)
             if not np.all(ok[down]):
                 why.append(f"shift {frac}: legs {np.flatnonzero(down & ~ok).tolist()} cannot "
                            "be put down")
                 continue
             q_final = _keep(q_final, cur, lost_m)
-            ok_fin, stable_fin, margin_fin = _judge(model, q_final, zero, down, lost_m)
+            ok_fin, stable_fin, margin_fin = _judge(model, q_final, aim, down, lost_m, relax)
             if not ok_fin:
                 why.append(f"shift {frac}: final stance unstable")
                 continue
             ok_seen, stable_seen, margin_seen = (
-                _judge(model, q_final, zero, view, lost_m)
+                _judge(model, q_final, aim, view, lost_m, relax)
                 if view.sum() >= 3 and not np.array_equal(view, down)
                 else (ok_fin, stable_fin, margin_fin))
             key = (stable_fin and stable_seen, stable_fin, min(margin_fin, margin_seen))
@@ -403,7 +414,7 @@ def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
     way = [cur]
     for k in range(1, BODY_STEPS + 1):
         s = k / BODY_STEPS
-        r_s = rpy_to_matrix(((1 - s) * roll, (1 - s) * pitch, 0.0))
+        r_s = rpy_to_matrix(((1 - s) * roll + s * aim[0], (1 - s) * pitch + s * aim[1], 0.0))
         qs, ok = ik_body(model, (tips_l - s * t) @ r_s)  # R_sᵀ (p_L − s·t), row-wise
         if not np.all(ok[rest]):
             why.append(f"body motion unreachable at {s:.2f}")
@@ -432,7 +443,7 @@ def plan_unload(model: RobotModel, q: np.ndarray, rpy: np.ndarray | list[float],
         keep = np.repeat(lost_m, 3)
         samples[:, keep] = q0[keep]
         cur[keep] = q0[keep]
-    fin = stability.classify(model, cur, zero, down)
+    fin = stability.classify(model, cur, aim, down, tilt=relax)
     return BodyRecovery(samples=samples, final=cur, shift=t, placed=placed, cls=fin.cls,
                         margin=float(fin.margin), duration=(len(samples) - 1) / rate_hz,
                         notes=notes)
@@ -453,14 +464,15 @@ def _keep(q_new: np.ndarray, q_old: np.ndarray, legs: np.ndarray) -> np.ndarray:
 
 
 def _judge(model: RobotModel, q: np.ndarray, rpy: np.ndarray, rest: np.ndarray,
-           ignore: np.ndarray) -> tuple[bool, bool, float]:
+           ignore: np.ndarray, relax: tuple[float, float] = (0.0, 0.0)
+           ) -> tuple[bool, bool, float]:
     """(whether the feet in ``rest`` alone hold the body — the state is not unstable —,
     whether it is stable, its margin), where the tip boxes of the legs in ``ignore`` do
     not count: a foot that slid out of its box is what is being put right, and a lost
     leg is where it fell."""
     if rest.sum() < 3:
         return False, False, -math.inf
-    c = stability.classify(model, q, rpy, rest)
+    c = stability.classify(model, q, rpy, rest, tilt=relax)
     if c.cls != "unstable":
         return True, c.cls == "stable", float(c.margin)
     own = tuple(f"tip_box.{LEG_NAMES[i]}." for i in np.flatnonzero(ignore))
@@ -517,6 +529,17 @@ def _lift(model: RobotModel, q: np.ndarray, legs: np.ndarray, up_b: np.ndarray,
     if np.all(risen > 0.3 * CLEARANCE):
         return sample_path(np.vstack([q, top]), v_max, rate_hz)[1][1:], top
     return None
+
+
+def _ground_z(plane: tuple[float, float, float], r_t: np.ndarray, t: np.ndarray,
+              xy: np.ndarray) -> np.ndarray:
+    """Heights in B' (the body at ``t`` in L, turned by ``r_t``: B' → L) of the points
+    on the ground plane z = a·x + b·y + c (L) above (x', y') in B': n·(R_t p' + t) = c
+    with n = (−a, −b, 1), solved for z'."""
+    a, b, c = plane
+    n = np.array([-a, -b, 1.0])
+    nr = n @ r_t  # n·R_t[:, k]
+    return (c - float(n @ t) - np.asarray(xy) @ nr[:2]) / nr[2]
 
 
 def _banded(tips: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -80,6 +80,8 @@ class Recovery:
     inclination: tuple[float, float]  # estimated ground (roll, pitch), rad
     fields: dict[str, Any] = field(default_factory=dict)  # for the planned event
     placed: list[int] = field(default_factory=list)  # legs put down at c_init
+    # (roll, pitch) rad the body stands tilted by at the end (the state's deliberate tilt)
+    tilt: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass
@@ -113,6 +115,23 @@ class TreeRecoveries:
             self._c_init[k] = treelib.c_init(self.model, roll, pitch)
         return self._c_init[k]
 
+    def tilted_nominal(self, m: dict[str, Any], incl: tuple[float, float]
+                       ) -> tuple[np.ndarray, tuple[float, float]]:
+        """The stance the gait walks on after a recovery and the body's tilt in it: c_init(β)
+        of the trees' inclination nearest the ground (§8.3), body level — or, where the
+        monitor takes the orientation limits about a deliberate tilt (``state.tilt``, the
+        gait's least tilt on a steep slope, where a level body cannot walk), the body at
+        that tilt and the feet on the ground as it then sees it: c_init(β − tilt)."""
+        tilt = m.get("tilt") or (0.0, 0.0)
+        tilt = (float(tilt[0]), float(tilt[1]))
+        k = self.planner.trees.nearest_inclination(*incl)
+        if tilt != (0.0, 0.0):
+            try:
+                return treelib.c_init(self.model, incl[0] - tilt[0], incl[1] - tilt[1]), tilt
+            except ValueError:
+                pass  # not even tilted: the nearest tree's, body level
+        return self.nominal(k), (0.0, 0.0)
+
     def first(self, m: dict[str, Any], slipping: list[int], lost: list[int],
               why: list[str]) -> Recovery | None:
         """The recovery to start at once from state ``m`` (None: none; ``why`` says why)."""
@@ -120,25 +139,27 @@ class TreeRecoveries:
         rpy = np.asarray(m["rpy"], dtype=float)
         sup = np.asarray(m["support"], dtype=bool)
         incl = self.inclination(m)
-        k = self.planner.trees.nearest_inclination(*incl)
-        nominal = self.nominal(k)
         if not self.level:
-            return Recovery("path", None, None, nominal, incl)
+            k = self.planner.trees.nearest_inclination(*incl)
+            return Recovery("path", None, None, self.nominal(k), incl)
+        nominal, tilt = self.tilted_nominal(m, incl)
         targets = tips_in_body(self.model, nominal)
         if lost:
             body = plan_unload(self.model, q, rpy, sup, targets, self.v_max, self.rate,
-                               [i for i in slipping if i not in lost], lost, why)
+                               [i for i in slipping if i not in lost], lost, why, tilt)
             if body is None or not self._in_range(body.samples, "limp", why):
                 return None
-            return self._from_body("limp", body, nominal, incl)
+            return self._from_body("limp", body, nominal, incl, tilt)
         if slipping:
             body = plan_unload(self.model, q, rpy, sup, targets, self.v_max, self.rate,
-                               slipping, (), why)
+                               slipping, (), why, tilt)
             if body is not None and self._in_range(body.samples, "slip", why):
-                return self._from_body("slip", body, nominal, incl)
-        body = plan_body_recovery(self.model, q, rpy, sup, targets, self.v_max, self.rate, why)
+                return self._from_body("slip", body, nominal, incl, tilt)
+        body = plan_body_recovery(self.model, q, rpy, sup, targets, self.v_max, self.rate, why,
+                                  tilt)
         if body is not None and self._in_range(body.samples, "body", why):
-            return self._from_body("body", body, nominal, incl)
+            return self._from_body("body", body, nominal, incl, tilt)
+        nominal = self.nominal(self.planner.trees.nearest_inclination(*incl))
         # No body pose over these feet holds: step each leg to the root p_s will end at
         # (the nearest node's tree root, a millisecond of search).
         _k, _near, root = self.planner.target(q, incl, sup)
@@ -157,7 +178,7 @@ class TreeRecoveries:
     def replace(self, m: dict[str, Any], legs: list[int], why: list[str]) -> Recovery | None:
         """Lift the re-armed ``legs`` from where they are and put them down at c_init."""
         incl = self.inclination(m)
-        nominal = self.nominal(self.planner.trees.nearest_inclination(*incl))
+        nominal, tilt = self.tilted_nominal(m, incl)
         # A limp leg can be pushed past its safe range: it starts from the nearest safe
         # angles (a step the driver's slew rule allows from where it is), if that is close.
         q = np.asarray(m["joints"], dtype=float).copy()
@@ -171,10 +192,10 @@ class TreeRecoveries:
                            np.asarray(m["rpy"], dtype=float),
                            np.asarray(m["support"], dtype=bool),
                            tips_in_body(self.model, nominal), self.v_max, self.rate, legs,
-                           (), why)
+                           (), why, tilt)
         if body is None or not self._in_range(body.samples, "replace", why):
             return None
-        return self._from_body("limp", body, nominal, incl)
+        return self._from_body("limp", body, nominal, incl, tilt)
 
     def plan_path(self, joints: np.ndarray, inclination: tuple[float, float],
                   support: list[bool]) -> RecoveryPlan:
@@ -226,9 +247,10 @@ class TreeRecoveries:
         return True
 
     def _from_body(self, execution: str, body: BodyRecovery, nominal: np.ndarray,
-                   incl: tuple[float, float]) -> Recovery:
+                   incl: tuple[float, float], tilt: tuple[float, float]) -> Recovery:
         return Recovery(execution, body.samples, body.final, nominal, incl,
                         {"body_placed": body.placed,
                          "body_shift_m": [float(v) for v in body.shift],
-                         "body_class": body.cls, "body_notes": body.notes},
-                        placed=list(body.placed))
+                         "body_class": body.cls, "body_notes": body.notes,
+                         "tilt_deg": [math.degrees(v) for v in tilt]},
+                        placed=list(body.placed), tilt=tilt)

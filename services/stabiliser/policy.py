@@ -697,6 +697,8 @@ class StabiliserPolicy:
         if rec is not None and rec.here is not None:
             req: Fields = {"op": "set_nominal", "joints": [float(v) for v in rec.here],
                            "nominal": [float(v) for v in rec.nominal], "level": self.level}
+            if any(rec.tilt):
+                req["tilt"] = [float(v) for v in rec.tilt]
             if ep.trigger.slipping:
                 # The re-placed foot is on the ground it slipped on: walking resumes with
                 # its swing, so it steps off before bearing the body there again.
