@@ -123,6 +123,38 @@ def test_missing_servo_is_unknown(model) -> None:
     assert s["class"] == "unknown" and s["violations"] == ["servo_missing.17"]
 
 
+def test_a_femur_at_its_torque_limit_for_50_ms_is_critical(model) -> None:
+    from services.monitor.logic import SATURATED_LOAD, SATURATED_S
+
+    mon = StateMonitor(model)
+    q = nominal_joints(model)
+    ident = model.servos.ids[1]  # front_left's femur
+    load = list(LOADED)
+    load[1] = -(SATURATED_LOAD + 0.05)
+    load[0] = 0.99  # a coxa at its limit is bracing, not carrying the body: not counted
+    classes = []
+    for k in range(8):
+        t = 10.0 + 0.01 * k
+        mon.on_imu([1.0, 0.0, 0.0, 0.0], now=t)
+        st = servo_state(q, load, seq=k)
+        st["t"] = t
+        s = mon.on_servo_state(st, now=t)
+        classes.append((s["class"], s["violations"]))
+    # 10 ms apart: at its limit from the first state, 50 ms later it is said
+    assert [c for c, _ in classes[:5]] == ["stable"] * 5
+    assert classes[int(round(SATURATED_S / 0.01))] == ("critical", [f"servo.{ident}.saturated"])
+    # a drop below the limit starts the count again
+    load[1] = -0.5
+    st = servo_state(q, load, seq=9)
+    st["t"] = 10.1
+    mon.on_imu([1.0, 0.0, 0.0, 0.0], now=10.1)
+    assert mon.on_servo_state(st, now=10.1)["class"] == "stable"
+    load[1] = -0.95
+    st = servo_state(q, load, seq=10)
+    st["t"] = 10.11
+    assert mon.on_servo_state(st, now=10.11)["class"] == "stable"
+
+
 @pytest.mark.slow
 def test_monitor_service(router: str, zsession) -> None:
     keys = Keys("phantomx")

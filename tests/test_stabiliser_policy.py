@@ -750,3 +750,65 @@ def test_on_a_steep_slope_the_recovery_keeps_the_gaits_tilt_and_hands_it_back(
                                treelib.c_init(MODEL, incl[0] - tilt[0], incl[1] - tilt[1]),
                                atol=1e-9)
     msg.GAIT_CONTROL.check(q_nom)
+
+
+def test_a_slip_during_a_recovery_makes_it_plan_again_at_once_from_that_state() -> None:
+    # A feet-fixed recovery keeps every support foot loaded; a foot that starts sliding
+    # under it would stay loaded to the end (its femur at the Torque Limit latches the
+    # overload): the recovery is planned again from that state, the servos kept, and
+    # the next stream goes on from where the servos are.
+    rec = FakeRecoveries(n=40, step=0.05)
+    w = World(recoveries=rec)
+    hand_over(w, violations=("orientation.roll",))
+    w.advance(0.2)
+    sent = len(w.commands)
+    assert w.p.phase is pol.Phase.STREAMING and rec.firsts == [([], [])]
+    out = w.state(violations=("slip.front_left",), seq=8)
+    said = "front_left slipping or at its Torque Limit during the recovery"
+    assert any(isinstance(a, pol.Log) and said in a.text for a in out)
+    assert rec.firsts == [([], []), ([0], [])]
+    assert w.ops() == ["pause", "acquire"]  # no new hand-over: the servos are kept
+    w.stream()
+    assert len(w.commands) > sent  # the new stream went out (the World checks the speed)
+    ex = [e for e in w.events if e["event"] == "executing"]
+    assert [e["execution"] for e in ex] == ["body", "slip"]
+    # A foot the recovery is already unloading, or a state without a new slip: nothing.
+    before = list(rec.firsts)
+    w.state(violations=("slip.front_left",), seq=9)
+    w.state(violations=("orientation.roll",), seq=10)
+    assert rec.firsts == before
+
+
+def test_replans_during_one_recovery_are_bounded() -> None:
+    rec = FakeRecoveries(n=200, step=0.05)
+    w = World(recoveries=rec)
+    hand_over(w, violations=("orientation.roll",))
+    for seq, leg in enumerate(LEG_NAMES[:4], start=8):
+        w.advance(0.05)
+        w.state(violations=(f"slip.{leg}",), seq=seq)
+    assert len(rec.firsts) == 1 + pol.MAX_REPLANS
+
+
+def test_a_leg_at_its_torque_limit_is_unloaded_like_a_slipping_one() -> None:
+    femur = MODEL.servos.ids[4]  # front_right's femur
+    trig = pol.analyse(MODEL, [f"servo.{femur}.saturated", "orientation.pitch"])
+    assert trig.saturated == [1] and trig.slipping == [] and trig.lost == []
+    assert trig.unload == [1]
+    # a lost leg is never unloaded by lifting it: it is left alone
+    both = pol.analyse(MODEL, [f"servo.{femur}.saturated", f"servo.{femur}.overload"])
+    assert both.lost == [1] and both.unload == []
+    rec = FakeRecoveries()
+    w = World(recoveries=rec)
+    hand_over(w, violations=(f"servo.{femur}.saturated",))
+    assert rec.firsts == [([1], [])]
+    w.stream()
+    w.state(cls="stable", seq=8)
+    w.release_ok()
+    assert w.query("set_nominal").fields["swing_first"] == [1]
+    # during another recovery, a femur reaching its limit makes it plan again
+    rec2 = FakeRecoveries(n=40, step=0.05)
+    w2 = World(recoveries=rec2)
+    hand_over(w2, violations=("orientation.pitch",))
+    w2.advance(0.1)
+    w2.state(violations=(f"servo.{femur}.saturated",), seq=8)
+    assert rec2.firsts == [([], []), ([1], [])]

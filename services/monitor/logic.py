@@ -17,7 +17,13 @@ critical (the stabiliser acts on them; the gait pauses on them without one):
   ``slip[6]`` carries each support foot's speed over ground (m/s);
 * ``servo.<id>.overload`` / ``.overheating`` / ``.input_voltage`` — a servo reporting
   an AX alarm, and ``servo.<id>.limp`` — one not holding (torque off, or its Torque
-  Limit at 0 after an alarm shutdown): its leg no longer carries the body as planned.
+  Limit at 0 after an alarm shutdown): its leg no longer carries the body as planned;
+* ``servo.<id>.saturated`` — a femur or tibia servo whose Present Load has stayed at its
+  Torque Limit (``SATURATED_LOAD``) for ``SATURATED_S``: the AX latches its overload
+  alarm once that lasts the overload time, so the leg must be unloaded before. In
+  normal walking no femur or tibia stayed there longer than 10 ms (six minutes, both
+  robots, every gait, in process); on a front foot's plate slip it comes 0.24–0.43 s
+  after the onset: late as a slip cue, but ahead of the alarm.
 
 A relaxed constraint: on a slope steeper than the robot model's ``[terrain]`` level
 slope the gait tilts the body up it on purpose, by the least angle the workspace needs,
@@ -62,6 +68,11 @@ LIFT_TOL = 0.012  # m (a swing rises 30–45 mm; a stance leg under a shifting l
 # The AX status bits that are alarms (the servo shuts down on them by default), in the
 # order their violations are listed.
 ALARMS = ("overload", "overheating", "input_voltage")
+# Present Load (fraction of full scale) at which a servo counts as at its Torque Limit:
+# the AX-18A's power-on Torque Limit is 983 / 1023 = 0.96 of full scale, and its load
+# reading is the PWM duty, which sits there while the output is saturated.
+SATURATED_LOAD = 0.9
+SATURATED_S = 0.05  # s in a row (five servo states at the bus's 100 Hz)
 
 
 @dataclass
@@ -83,6 +94,8 @@ class StateMonitor:
     seq: int = 0
     servo_seen: np.ndarray = field(default_factory=lambda: np.full(18, -np.inf))
     slip: SlipDetector = field(default_factory=SlipDetector)
+    # per servo: since when (driver clock) its load has been at the Torque Limit
+    saturated_since: np.ndarray = field(default_factory=lambda: np.full(18, np.nan))
 
     def on_imu(self, quat: list[float], now: float) -> None:
         q = np.asarray(quat, dtype=float)
@@ -161,6 +174,7 @@ class StateMonitor:
             float(servo["t"]), tips, self.slip_candidates(now, support, tips, servo.get("goal")))
         extra = [f"slip.{LEG_NAMES[i]}" for i in np.flatnonzero(slipping)]
         extra += self.servo_violations(servo)
+        extra += self.saturation_violations(servo)
         if extra:
             violations += extra
             if cls == "stable":
@@ -215,6 +229,20 @@ class StateMonitor:
             goal_tips = np.array(tips_in_body_list(self.model, list(goal)))
             sup = sup & (goal_tips[:, 2] - tips[:, 2] <= LIFT_TOL)
         return sup
+
+    def saturation_violations(self, servo: dict) -> list[str]:
+        """``servo.<id>.saturated`` for each femur / tibia servo at its Torque Limit for
+        SATURATED_S (the driver's clock: the poll times, free of the network's jitter)."""
+        t = float(servo["t"])
+        load = np.abs(np.asarray(servo["load"], dtype=float))
+        at = load >= SATURATED_LOAD
+        at[0::3] = False  # the coxae carry the legs' sideways bracing, not the body
+        since = self.saturated_since
+        since[~at] = np.nan
+        since[at & np.isnan(since)] = t
+        ids = self.model.servos.ids
+        return [f"servo.{ids[j]}.saturated" for j in np.flatnonzero(at)
+                if t - since[j] >= SATURATED_S - 1e-9]
 
     def servo_violations(self, servo: dict) -> list[str]:
         """``servo.<id>.<alarm>`` for each AX alarm bit, ``servo.<id>.limp`` for each

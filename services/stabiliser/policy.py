@@ -39,7 +39,11 @@ servos are handed back.
 What a critical state calls for
 -------------------------------
 
-* ``slip.<leg>`` in the violations: that foot is unloaded and re-placed (``slip``);
+* ``slip.<leg>`` in the violations: that foot is unloaded and re-placed (``slip``); so is
+  a leg with ``servo.<id>.saturated`` (a femur or tibia at its Torque Limit: the AX
+  latches its overload alarm once that lasts the overload time);
+* either of them, or a lost leg, during a recovery that keeps that leg loaded: the
+  recovery is planned again at once from that state, the servos kept;
 * ``servo.<id>.overload`` / ``.overheating`` / ``.input_voltage`` / ``.limp``: the leg of
   that servo is lost. The body is recovered on the other legs and the lost leg is never
   commanded to carry load (``limp``); then ``servo/torque {enable: true}`` re-arms it
@@ -84,6 +88,7 @@ COOLDOWN_S = 0.5  # after handing back, states need this long to reflect the new
 FAIL_BACKOFF_S = 2.0  # after a failed hand-over, before acting on a state again
 STALE_S = 0.2  # only act on fresh states: older ones are a backlog
 MAX_ATTEMPTS = 2
+MAX_REPLANS = 2  # a slip or a lost leg during a recovery: plans from that state
 PLAN_WAIT_S = 2.0  # owning the servos, the samples must be there by then (p_s: ≤ 0.5 s)
 ALARMS = ("overload", "overheating", "input_voltage")  # with "limp": the leg is lost
 QUERY_GRACE_S = 0.1  # the policy's deadline over the query's own timeout
@@ -159,12 +164,20 @@ class Trigger:
     lost: list[int]  # legs with a servo in alarm or limp
     lost_ids: list[int]  # those servos' bus ids
     torque_off: bool  # every servo limp, none in alarm
+    saturated: list[int] = field(default_factory=list)  # legs with servo.<id>.saturated
+
+    @property
+    def unload(self) -> list[int]:
+        """The legs to unload and re-place: slipping, or with a femur or tibia at its
+        Torque Limit (before the AX latches its overload); a lost leg is left alone."""
+        return sorted((set(self.slipping) | set(self.saturated)) - set(self.lost))
 
 
 def analyse(model: RobotModel, violations: list[str]) -> Trigger:
     """The slipping and lost legs a state's violations name (unknown names are ignored)."""
     joint_of = {ident: j for j, ident in enumerate(model.servos.ids)}
     slipping: set[int] = set()
+    saturated: set[int] = set()
     lost_ids: set[int] = set()
     limp_ids: set[int] = set()
     alarmed = False
@@ -174,6 +187,9 @@ def analyse(model: RobotModel, violations: list[str]) -> Trigger:
             slipping.add(LEG_NAMES.index(parts[1]))
         elif len(parts) == 3 and parts[0] == "servo" and parts[1].isdigit():
             ident = int(parts[1])
+            if ident in joint_of and parts[2] == "saturated":
+                saturated.add(joint_of[ident] // 3)
+                continue
             if ident not in joint_of or parts[2] not in (*ALARMS, "limp"):
                 continue
             lost_ids.add(ident)
@@ -183,7 +199,7 @@ def analyse(model: RobotModel, violations: list[str]) -> Trigger:
                 alarmed = True
     lost = sorted({joint_of[i] // 3 for i in lost_ids})
     torque_off = not alarmed and len(limp_ids) == len(joint_of)
-    return Trigger(sorted(slipping), lost, sorted(lost_ids), torque_off)
+    return Trigger(sorted(slipping), lost, sorted(lost_ids), torque_off, sorted(saturated))
 
 
 def servos_holding(model: RobotModel, violations: list[str], ids: list[int]) -> bool:
@@ -243,6 +259,7 @@ class Episode:
     held: tuple[np.ndarray, np.ndarray] | None = None
     carried: np.ndarray = field(default_factory=lambda: np.zeros(18))
     last: np.ndarray | None = None  # the last goal streamed in this recovery
+    replans: int = 0  # times a state during the recovery made it plan again
 
 
 class StabiliserPolicy:
@@ -309,7 +326,35 @@ class StabiliserPolicy:
                 and m["class"] != "unknown"
                 and servos_holding(self.model, m["violations"], ep.trigger.lost_ids)):
             return self._replace(m, now)
+        if self.phase in (Phase.STREAMING, Phase.SETTLING) and rx > ep.t0:
+            return self._mid_recovery(m, rx, now)
         return []
+
+    def _mid_recovery(self, m: Fields, rx: float, now: float) -> list[Action]:
+        """A state during a recovery that names a slipping foot the recovery keeps loaded
+        or a leg lost since it began: the recovery would go on loading it (a femur at its
+        Torque Limit latches its overload within the overload time), so it is planned
+        again at once from this state, the servos kept (at most MAX_REPLANS times)."""
+        ep = self.ep
+        assert ep is not None and ep.rec is not None
+        if not ep.owned or ep.replans >= MAX_REPLANS or ep.trigger.lost:
+            return []  # a lost leg's recovery goes on to its re-arming as planned
+        new = analyse(self.model, m["violations"])
+        if new.torque_off:
+            return []
+        handled = set(ep.trigger.unload) | set(ep.rec.placed) | set(ep.placed)
+        unload = [leg for leg in new.unload if leg not in handled]
+        if not unload and not new.lost:
+            return []
+        what = ", ".join([f"{LEG_NAMES[i]} slipping or at its Torque Limit" for i in unload]
+                         + [f"{LEG_NAMES[i]} lost" for i in new.lost])
+        self.ep = Episode(state=m, rx=rx, trigger=new, first_rx=ep.first_rx,
+                          attempt=ep.attempt, gait=ep.gait, paused_t=now, acquired_t=now,
+                          owned=True, held=ep.held, last=ep.last, replans=ep.replans + 1)
+        self.phase = Phase.READY
+        self.deadline = now + PLAN_WAIT_S
+        return [Log("warning", f"{what} during the recovery: planned again from state "
+                    f"{m['seq']}")]
 
     def on_reply(self, qid: int, reply: Fields | None, error: str | None,
                  now: float) -> list[Action]:
@@ -468,7 +513,7 @@ class StabiliserPolicy:
         m = ep.state
         why: list[str] = []
         try:
-            rec = self.recoveries.first(m, ep.trigger.slipping, ep.trigger.lost, why)
+            rec = self.recoveries.first(m, ep.trigger.unload, ep.trigger.lost, why)
         except ValueError as exc:  # a state the planners cannot work with
             rec, why = None, [*why, str(exc)]
         if rec is None:
@@ -584,7 +629,7 @@ class StabiliserPolicy:
         slipping or lost, carry none."""
         assert ep.held is not None
         keep = np.asarray(ep.state["support"], dtype=bool).copy()
-        moved = set(ep.trigger.slipping) | set(ep.trigger.lost)
+        moved = set(ep.trigger.unload) | set(ep.trigger.lost)
         if ep.rec is not None:
             moved |= set(ep.rec.placed)
         keep[sorted(moved)] = False
@@ -699,10 +744,11 @@ class StabiliserPolicy:
                            "nominal": [float(v) for v in rec.nominal], "level": self.level}
             if any(rec.tilt):
                 req["tilt"] = [float(v) for v in rec.tilt]
-            if ep.trigger.slipping:
-                # The re-placed foot is on the ground it slipped on: walking resumes with
-                # its swing, so it steps off before bearing the body there again.
-                req["swing_first"] = list(ep.trigger.slipping)
+            if ep.trigger.unload:
+                # The re-placed foot is on the ground it slipped on (or that overloaded
+                # it): walking resumes with its swing, so it steps off before bearing the
+                # body there again.
+                req["swing_first"] = list(ep.trigger.unload)
             return self._ask("gait", "set_nominal", req, now, HANDBACK_TIMEOUT_S,
                              Phase.NOMINAL)
         return self._ask("gait", "resume", {"op": "resume"}, now, HANDBACK_TIMEOUT_S,
