@@ -275,8 +275,10 @@ def slip_event(rig: Rig, plan: EventPlan, observe_cycles: float, plate: str,
     out["timing"] = tm.as_dict()
     # At speed: the gait accelerates over one cycle.
     wait_for(lambda: now() - rig.walk_started >= 2.0 * cycle, 3.0 * cycle + 1.0)
-    # A lift-off after a whole cycle of uninterrupted walking: the odometry speed over that
-    # cycle then predicts the foothold (a stabiliser pause in it would not).
+    # A lift-off after two whole cycles of uninterrupted walking: the odometry speed over
+    # the last then predicts the foothold. A stabiliser pause in them would not, and nor
+    # would the cycle after it: the gait resumes from rest and takes a cycle to reach its
+    # speed again (a speed measured over that cycle put the plate 12 cm short of the foot).
     t_arm = t_wait = now()
     t_lift = None
     deadline = now() + 6.0 * cycle + 5.0
@@ -286,7 +288,7 @@ def slip_event(rig: Rig, plan: EventPlan, observe_cycles: float, plate: str,
             break
         t = r.liftoff_after(plan.leg, t_arm)
         assert t is not None
-        if r.walking_throughout(t - cycle, t):
+        if r.walking_throughout(t - 2.0 * cycle, t):
             t_lift = t
         t_arm = t
     if t_lift is None:
