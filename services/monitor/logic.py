@@ -95,7 +95,7 @@ class StateMonitor:
     servo_seen: np.ndarray = field(default_factory=lambda: np.full(18, -np.inf))
     slip: SlipDetector = field(default_factory=SlipDetector)
     # per servo: since when (driver clock) its load has been at the Torque Limit
-    saturated_since: np.ndarray = field(default_factory=lambda: np.full(18, np.nan))
+    saturated_since: list[float | None] = field(default_factory=lambda: [None] * 18)
 
     def on_imu(self, quat: list[float], now: float) -> None:
         q = np.asarray(quat, dtype=float)
@@ -232,17 +232,24 @@ class StateMonitor:
 
     def saturation_violations(self, servo: dict) -> list[str]:
         """``servo.<id>.saturated`` for each femur / tibia servo at its Torque Limit for
-        SATURATED_S (the driver's clock: the poll times, free of the network's jitter)."""
+        SATURATED_S (the driver's clock: the poll times, free of the network's jitter).
+        Python floats, as the slip detector: per state this is 2 µs, numpy's was 9."""
         t = float(servo["t"])
-        load = np.abs(np.asarray(servo["load"], dtype=float))
-        at = load >= SATURATED_LOAD
-        at[0::3] = False  # the coxae carry the legs' sideways bracing, not the body
         since = self.saturated_since
-        since[~at] = np.nan
-        since[at & np.isnan(since)] = t
         ids = self.model.servos.ids
-        return [f"servo.{ids[j]}.saturated" for j in np.flatnonzero(at)
-                if t - since[j] >= SATURATED_S - 1e-9]
+        out = []
+        for j, v in enumerate(servo["load"]):
+            if j % 3 == 0:  # the coxae carry the legs' sideways bracing, not the body
+                continue
+            if abs(v) >= SATURATED_LOAD:
+                s0 = since[j]
+                if s0 is None:
+                    since[j] = s0 = t
+                if t - s0 >= SATURATED_S - 1e-9:
+                    out.append(f"servo.{ids[j]}.saturated")
+            elif since[j] is not None:
+                since[j] = None
+        return out
 
     def servo_violations(self, servo: dict) -> list[str]:
         """``servo.<id>.<alarm>`` for each AX alarm bit, ``servo.<id>.limp`` for each
