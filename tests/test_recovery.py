@@ -322,21 +322,15 @@ def test_on_a_steep_slope_the_body_recovers_to_the_deliberate_tilt_not_level() -
     # 20° up: the gait walks with the body nose-up by the least tilt (7.2°) and the monitor
     # takes the orientation limits about it. Rolled by 3.5° with the feet at the ends of
     # their strides, a level body cannot be reached over those feet; the tilted one can.
-    from common.kinematics import ik_body, tips_in_body
+    from common.kinematics import tips_in_body
     from common.rotations import rpy_to_matrix
     from services.stabiliser.body import plan_body_recovery
+    from tests.slope_states import mid_stride_on_a_slope
 
     model = load_model("phantomx")
-    slope = math.radians(20.0)
-    tilt = model.terrain.least_tilt(slope, 0.0)
+    st = mid_stride_on_a_slope(model, 20.0)
+    slope, tilt, rpy, tips_l, q = st.slope, st.tilt, st.rpy, st.tips_l, st.joints
     assert tilt[1] == pytest.approx(math.radians(-7.2))
-    tips_l = np.asarray(model.nominal_tips, dtype=float).copy()
-    tips_l[[0, 3, 4], 0] += 0.03
-    tips_l[[1, 2, 5], 0] -= 0.03
-    tips_l[:, 2] = -0.095 + math.tan(slope) * tips_l[:, 0]
-    rpy = (tilt[0] + math.radians(3.5), tilt[1], 0.0)
-    q, ok = ik_body(model, tips_l @ np.asarray(rpy_to_matrix(rpy)), safe=True)
-    assert ok.all()
     sup = np.ones(6, dtype=bool)
     assert stability.classify(model, q, rpy, sup, tilt=tilt).cls == "critical"
     nominal = tips_in_body(model, treelib.c_init(model, -tilt[0], -slope - tilt[1]))

@@ -716,15 +716,10 @@ def test_on_a_steep_slope_the_recovery_keeps_the_gaits_tilt_and_hands_it_back(
     # The state says the orientation limits are taken about the gait's tilt (7.2° nose up
     # on 20°): the recovery turns the body to that tilt, not level, and the gait is told
     # it stands at it (set_nominal tilt), with c_init of the slope as the tilted body sees it.
-    slope = math.radians(20.0)
-    tilt = MODEL.terrain.least_tilt(slope, 0.0)
-    tips_l = np.asarray(MODEL.nominal_tips, dtype=float).copy()
-    tips_l[[0, 3, 4], 0] += 0.03
-    tips_l[[1, 2, 5], 0] -= 0.03
-    tips_l[:, 2] = -0.095 + math.tan(slope) * tips_l[:, 0]
-    rpy = (tilt[0] + math.radians(3.5), tilt[1], 0.0)
-    q, ok = ik_body(MODEL, tips_l @ np.asarray(rpy_to_matrix(rpy)), safe=True)
-    assert ok.all()
+    from tests.slope_states import mid_stride_on_a_slope
+
+    st = mid_stride_on_a_slope(MODEL, 20.0)
+    slope, tilt, rpy, q = st.slope, st.tilt, st.rpy, st.joints
     w = World(recoveries=recoveries)
     m = state(joints=q, violations=("orientation.roll",), rpy=rpy)
     m["tilt"] = list(tilt)
