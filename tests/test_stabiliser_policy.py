@@ -755,10 +755,12 @@ def test_a_slip_during_a_recovery_makes_it_plan_again_at_once_from_that_state() 
     rec = FakeRecoveries(n=40, step=0.05)
     w = World(recoveries=rec)
     hand_over(w, violations=("orientation.roll",))
-    w.advance(0.2)
+    w.advance(0.205)  # 5 ms after a goal: the next stream's first is a period after it
     sent = len(w.commands)
     assert w.p.phase is pol.Phase.STREAMING and rec.firsts == [([], [])]
     out = w.state(violations=("slip.front_left",), seq=8)
+    w.advance(0.03)
+    assert w.commands[sent].t - w.commands[sent - 1].t == pytest.approx(1 / pol.COMMAND_RATE)
     said = "front_left slipping or at its Torque Limit during the recovery"
     assert any(isinstance(a, pol.Log) and said in a.text for a in out)
     assert rec.firsts == [([], []), ([0], [])]

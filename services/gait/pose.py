@@ -86,7 +86,7 @@ def pose_check(model: RobotModel, nominal: np.ndarray, lo: np.ndarray, hi: np.nd
     values = pose.as_list()
     if not all(math.isfinite(v) for v in values):
         return "height, roll and pitch must be finite", 0.0
-    q, ok = ik_body(model, posed_tips(np.asarray(nominal, dtype=float), pose), safe=True)
+    q, ok = ik_body(model, posed_tips(np.asarray(nominal, dtype=float), pose))
     ok = np.asarray(ok)
     if not np.all(ok):
         return f"legs {np.flatnonzero(~ok).tolist()} cannot reach the posed stance", 0.0
@@ -101,8 +101,7 @@ def pose_check(model: RobotModel, nominal: np.ndarray, lo: np.ndarray, hi: np.nd
     safe_lo, safe_hi = np.asarray(env.ranges, dtype=float).T
     nom = np.asarray(nominal, dtype=float)
     probes = [reach_probes(nom, lo, hi, f * step_height) for f in LIFT_FRACTIONS]
-    # every lift in one call
-    qp, okp = ik_body(model, posed_tips(np.stack(probes), pose), safe=True)
+    qp, okp = ik_body(model, posed_tips(np.stack(probes), pose))  # every lift in one call
     with np.errstate(invalid="ignore"):  # NaN joints of unreachable legs
         inside = np.all((qp >= safe_lo) & (qp <= safe_hi), axis=1)  # (lifts, 18)
     fits = np.all(np.asarray(okp), axis=1) & np.all(inside.reshape(-1, 6, 3), axis=2)

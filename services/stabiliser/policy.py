@@ -259,6 +259,7 @@ class Episode:
     held: tuple[np.ndarray, np.ndarray] | None = None
     carried: np.ndarray = field(default_factory=lambda: np.zeros(18))
     last: np.ndarray | None = None  # the last goal streamed in this recovery
+    last_t: float = -math.inf  # the time that goal was stamped with
     replans: int = 0  # times a state during the recovery made it plan again
 
 
@@ -350,7 +351,8 @@ class StabiliserPolicy:
                          + [f"{LEG_NAMES[i]} lost" for i in new.lost])
         self.ep = Episode(state=m, rx=rx, trigger=new, first_rx=ep.first_rx,
                           attempt=ep.attempt, gait=ep.gait, paused_t=now, acquired_t=now,
-                          owned=True, held=ep.held, last=ep.last, replans=ep.replans + 1)
+                          owned=True, held=ep.held, last=ep.last, last_t=ep.last_t,
+                          replans=ep.replans + 1)
         self.phase = Phase.READY
         self.deadline = now + PLAN_WAIT_S
         return [Log("warning", f"{what} during the recovery: planned again from state "
@@ -577,7 +579,10 @@ class StabiliserPolicy:
     def _start_stream(self, samples: np.ndarray, now: float) -> list[Action]:
         ep = self.ep
         assert ep is not None and ep.owned
-        ep.samples, ep.sent, ep.t0 = samples, 0, now
+        # A stream that follows another within one recovery (a re-plan from a state that
+        # came mid-stream) starts a command period after the last goal, never sooner: the
+        # driver's slew rule measures each step over the stamps' difference.
+        ep.samples, ep.sent, ep.t0 = samples, 0, max(now, ep.last_t + 1.0 / self.rate)
         if ep.held is not None:
             ep.carried = self.carried_load(ep)
         self.phase = Phase.STREAMING
@@ -613,6 +618,7 @@ class StabiliserPolicy:
             out.append(Command(tuple(q), ep.t0 + tick / self.rate, self.seq))
             ep.sent = tick + 1
             ep.last = qa
+            ep.last_t = ep.t0 + tick / self.rate
             caught_up = ep.sent >= n and bool(np.allclose(qa, target, atol=1e-12))
             if not ep.first_sent:
                 ep.first_sent = True
@@ -711,7 +717,7 @@ class StabiliserPolicy:
                               trigger=analyse(self.model, state["violations"]),
                               first_rx=ep.first_rx, attempt=ep.attempt + 1, gait=ep.gait,
                               paused_t=now, acquired_t=now, owned=True, held=ep.held,
-                              last=ep.last)
+                              last=ep.last, last_t=ep.last_t)
             self.phase = Phase.READY
             self.deadline = now + PLAN_WAIT_S
             return [Log("warning", f"not stable within {settle:.1f} s of the last command: "
