@@ -70,8 +70,11 @@ LIFT_TOL = 0.012  # m (a swing rises 30–45 mm; a stance leg under a shifting l
 ALARMS = ("overload", "overheating", "input_voltage")
 # Present Load (fraction of full scale) at which a servo counts as at its Torque Limit:
 # the AX-18A's power-on Torque Limit is 983 / 1023 = 0.96 of full scale, and its load
-# reading is the PWM duty, which sits there while the output is saturated.
-SATURATED_LOAD = 0.9
+# reading is the PWM duty, which sits there while the output is saturated. 0.9 was too
+# low at Compliance Slope 32 and with a payload: a middle femur held 0.9–0.95 for 0.2 s
+# in normal walking (in process), and in the whole system the stabiliser then kept the
+# long robot from walking at all in 10 of the grid's 32 cells.
+SATURATED_LOAD = 0.95
 SATURATED_S = 0.05  # s in a row (five servo states at the bus's 100 Hz)
 
 
