@@ -738,6 +738,7 @@ STABILISER_EVENT = Tagged("stabiliser/event", "event", {
         body_shift_m=(f_floats(3, -10.0, 10.0), OPT),
         body_class=(f_str(CLASSES), OPT),
         body_notes=(F_STRS, OPT),
+        tilt_deg=(F_DEG2, OPT),  # the body's tilt at the end (state.tilt; zero: level)
         # p_s for telemetry, thinned to ≤ 256 rows (first and last kept): 18 floats a row
         # stay well inside MAX_PAYLOAD_BYTES.
         path=(f_list(f_floats(N_JOINTS, -ANGLE, ANGLE), 256), OPT),
