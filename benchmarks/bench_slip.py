@@ -37,6 +37,7 @@ if str(REPO) not in sys.path:
 from benchmarks.slip_rig import PlateAt, Recording, SlipRig  # noqa: E402
 from common.kinematics import tips_in_body  # noqa: E402
 from common.model import load_model  # noqa: E402
+from services.monitor.logic import StateMonitor  # noqa: E402
 from services.monitor.slip import SlipDetector, SlipParams  # noqa: E402
 
 ONSET_SPEED = 0.05  # m/s (the issue's definition of a slip in sim/truth)
@@ -92,6 +93,20 @@ def false_alarms(rec: Recording, slipping: np.ndarray, t_from: float = 1.0,
     return out
 
 
+def saturations(rec: Recording, t_from: float = 1.0) -> int:
+    """How often the monitor would call a servo at its Torque Limit in this walk (starts of
+    a ``servo.<id>.saturated`` violation), fed the recorded loads as the monitor is."""
+    mon = StateMonitor(load_model(rec.robot))
+    n, before = 0, set()
+    for k in range(len(rec.t)):
+        now = set(mon.saturation_violations({"t": float(rec.t[k]),
+                                             "load": rec.load[k].tolist()}))
+        if rec.t[k] >= t_from:
+            n += len(now - before)
+        before = now
+    return n
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hexapod bench slip", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -100,24 +115,35 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--walk-s", type=float, default=60.0, help="s of walking per gait")
     p.add_argument("--gait", action="append", default=None)
     p.add_argument("--record", type=Path, default=None, help="write recordings here")
+    p.add_argument("--compliance-slope", type=int, default=None, help="as hexapod sim's")
+    p.add_argument("--payload-kg", type=float, default=None, help="as hexapod sim's")
     args = p.parse_args(argv)
     if args.seeds < 1 or args.walk_s <= 2.0:
         p.error("--seeds ≥ 1, --walk-s > 2")
     robots = args.robot or ["phantomx_long", "phantomx"]
+    from services.sim.physics import Overrides
+
+    try:  # the simulator's own checks of the flags
+        sim_kwargs = {"overrides": Overrides(compliance_slope=args.compliance_slope,
+                                             payload_kg=args.payload_kg)}
+    except ValueError as exc:
+        p.error(str(exc))
     gaits = args.gait or ["tripod", "ripple", "wave"]
     if args.record:
         args.record.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     print(f"\nSlip detector ({SlipParams()}), in-process rig\n")
+    print(f"compliance slope {args.compliance_slope or 'of the model file'}, payload "
+          f"{args.payload_kg or 0:g} kg\n")
     print("| robot | slips | detected | latency p50 / p90 / max (ms) | gait | false alarms "
-          "/ min | walked s |")
-    print("|---|---|---|---|---|---|---|")
+          "/ min | walked s | at the Torque Limit (servo.<id>.saturated) / min |")
+    print("|---|---|---|---|---|---|---|---|")
     for robot in robots:
         lat: list[float] = []
         n_slips = 0
         for seed in range(args.seeds):
             for leg in range(6):
-                rig = SlipRig(robot, seed=seed)
+                rig = SlipRig(robot, seed=seed, sim_kwargs=sim_kwargs)
                 rec = rig.walk(6.5, plate=PlateAt(leg=leg, after_s=2.5 + 0.37 * seed))
                 n_slips += true_onset(rec, leg, rec.plate_at) is not None
                 v = latency(rec, detect(rec))
@@ -128,16 +154,18 @@ def main(argv: list[str] | None = None) -> int:
         q = np.percentile(lat, [50, 90, 100]) * 1e3 if lat else [np.nan] * 3
         first = True
         for gait in gaits:
-            rig = SlipRig(robot, gait=gait)
+            rig = SlipRig(robot, gait=gait, sim_kwargs=sim_kwargs)
             rec = rig.walk(args.walk_s)
             fa = false_alarms(rec, detect(rec))
+            sat = saturations(rec)
             if args.record and gait == "tripod":
                 rec.save(args.record / f"{robot}-walk-{gait}.npz")
             head = (f"| {robot} | {n_slips} | {len(lat)} | {q[0]:.0f} / {q[1]:.0f} / {q[2]:.0f} "
                     if first else "| | | | ")
             first = False
             print(f"{head}| {gait} | {60.0 * len(fa) / (args.walk_s - 1.0):.2f} "
-                  f"({len(fa)}) | {args.walk_s - 1.0:.0f} |", flush=True)
+                  f"({len(fa)}) | {args.walk_s - 1.0:.0f} | "
+                  f"{60.0 * sat / (args.walk_s - 1.0):.2f} ({sat}) |", flush=True)
     print(f"\nwall {time.perf_counter() - t0:.0f} s")
     return 0
 
