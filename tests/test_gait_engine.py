@@ -316,6 +316,29 @@ def test_a_jump_of_the_gait_is_spread_over_ticks_the_driver_accepts(monkeypatch)
     assert e.generator.mode == "walking"
 
 
+def test_after_a_cut_link_the_new_stream_starts_from_the_goals_the_driver_holds() -> None:
+    """The gait walks on for half a second after the link goes (its goals never arrive),
+    pauses on the silent monitor, and the driver holds the last goal it received. A new
+    goal then streams from that hold at the gait's step, not from the gait's own last
+    goal, which a swing leg can be half a radian past (the driver refuses that jump)."""
+    e = make()
+    t = walking(e)
+    t, _ = run(e, t, 0.3)
+    held = e.sent.copy()  # the last goal that reached the driver
+    t, lost = run(e, t, STATE_STALE_S + 0.1, states=False)  # the goals are lost
+    assert e.generator.mode == "paused"
+    ahead = np.array([q for q in lost if q is not None])
+    assert np.max(np.abs(ahead[-1] - held)) > 0.2  # the gait's own goal ran on
+    e.on_servo_state([float(v) for v in held], None, t, t, [float(v) for v in held])
+    e.on_state(state(), t)
+    assert e.on_goal({"x": 1.0, "y": 0.0}, t) == "walking"
+    t, outs = run(e, t, 0.4)
+    seq = np.array([held, *[q for q in outs if q is not None]])
+    step = STEP_FRACTION * envelope.of_model(MODEL).v_max * DT
+    assert len(seq) > 10
+    assert np.max(np.abs(np.diff(seq, axis=0))) <= step + 1e-12
+
+
 def test_unknown_state_pauses_until_a_new_goal_after_sensing_is_back() -> None:
     e = make()
     e.on_state(state("unknown", ("imu_missing",)), 0.0)  # at start-up: no pause
@@ -525,3 +548,18 @@ def test_walking_in_a_pose_stays_inside_the_envelope() -> None:
     for k, q in enumerate(qs):
         assert envelope.check_pose(env, list(q)) is None
         assert tracker.check(list(q), k * DT) is None
+
+
+def test_a_stance_with_no_reachable_stride_is_refused_and_changes_nothing() -> None:
+    """A set_nominal whose stance is valid but leaves a leg no stride it reaches (a tibia
+    0.56 rad out: the fuzz test's find) is refused with the reason; the gait keeps its
+    stance."""
+    e = make()
+    t = walking(e)
+    e.on_control({"op": "pause"}, t)
+    before = e.generator.nominal.copy()
+    q = nominal_joints(MODEL).copy()
+    q[17] -= 0.5625
+    with pytest.raises(msg.MessageError, match="no reachable stride"):
+        e.on_control({"op": "set_nominal", "joints": [float(v) for v in q]}, t)
+    np.testing.assert_array_equal(e.generator.nominal, before)

@@ -263,11 +263,14 @@ class GaitEngine:
                         f"tilt: ({math.degrees(tilt[0]):.1f}°, {math.degrees(tilt[1]):.1f}°) "
                         f"beyond the model's largest deliberate tilt (roll "
                         f"{math.degrees(max_roll):.1f}°, pitch {math.degrees(max_pitch):.1f}°)")
-            g.set_nominal(validate_nominal(self.model, m["joints"], walk_on=nominal is None),
-                          None if nominal is None else validate_nominal(self.model, nominal,
-                                                                        walk_on=True),
-                          level=m.get("level"), swing_first=m.get("swing_first") or (),
-                          tilt=tilt)
+            joints = validate_nominal(self.model, m["joints"], walk_on=nominal is None)
+            walk_on = None if nominal is None else validate_nominal(self.model, nominal,
+                                                                    walk_on=True)
+            try:
+                g.set_nominal(joints, walk_on, level=m.get("level"),
+                              swing_first=m.get("swing_first") or (), tilt=tilt)
+            except ValueError as exc:  # no stride the legs reach around it
+                raise msg.MessageError(f"set_nominal: the stance to walk on: {exc}") from exc
             self.stand_up = []  # it stands where it was told
         elif op == "pose":
             t = g.pose_target
@@ -479,10 +482,20 @@ class GaitEngine:
         if v is not None:
             self._note(self._safety_stop(f"command outside the safety envelope: {v.text}"))
             return None
-        joints = limit_step(self.sent, np.asarray(joints, dtype=float),
+        # A new stream catches up from the goals the driver holds, not from the gait's
+        # own last goals: those it sent while the link was down never arrived, and a swing
+        # leg carries no offset (common/compliance.py), so it could be far ahead.
+        previous = self.sent if self.sent is not None else self._held_goals()
+        joints = limit_step(previous, np.asarray(joints, dtype=float),
                             STEP_FRACTION * self.envelope.v_max * self.period)
         self.sent = joints
         return joints
+
+    def _held_goals(self) -> np.ndarray | None:
+        g = self.goal_held
+        if g is None or g.shape != (18,) or not np.all(np.isfinite(g)):
+            return None
+        return g
 
     def may_send(self, stream: int) -> bool:
         """Whether joints :meth:`tick` returned in ``stream`` may still go out: the stream

@@ -203,6 +203,10 @@ class GaitGenerator:
     # -- configuration ----------------------------------------------------------------------
 
     def _set_stance(self, joints: np.ndarray) -> None:
+        """Stand in ``joints`` as the nominal stance; a stance with no reachable stride
+        (ValueError) leaves the gait as it was."""
+        before = (getattr(self, "_q", None), getattr(self, "tips", None),
+                  getattr(self, "nominal", None), getattr(self, "_nominal_plane", None))
         self._q = np.asarray(joints, dtype=float).reshape(18).copy()
         self.tips = np.asarray(tips_in_body(self.model, self._q), dtype=float)
         self.nominal = self.tips.copy()
@@ -210,7 +214,11 @@ class GaitGenerator:
         # ground; terrain-aware footholds keep c0 and take the slope from observation.
         a = np.column_stack([self.nominal[:, 0], self.nominal[:, 1], np.ones(N_LEGS)])
         self._nominal_plane = np.linalg.lstsq(a, self.nominal[:, 2], rcond=None)[0]
-        self._configure()
+        try:
+            self._configure()
+        except ValueError:
+            self._q, self.tips, self.nominal, self._nominal_plane = before
+            raise
         for leg in self.legs:
             leg.stance = True
             leg.swing = None
@@ -279,7 +287,7 @@ class GaitGenerator:
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             k = np.where(disp > 1e-12, room / disp, np.inf)
         scale = float(np.min(k))
-        if abs(d[2]) > 0.0:
+        if abs(d[2]) > 1e-12:  # a subnormal ω would overflow: nothing binds then
             scale = min(scale, self.params.max_yaw_rate / abs(d[2]))
         return scale
 
