@@ -563,3 +563,26 @@ def test_a_stance_with_no_reachable_stride_is_refused_and_changes_nothing() -> N
     with pytest.raises(msg.MessageError, match="no reachable stride"):
         e.on_control({"op": "set_nominal", "joints": [float(v) for v in q]}, t)
     np.testing.assert_array_equal(e.generator.nominal, before)
+
+
+def test_a_new_grant_streams_from_the_goals_in_the_driver_s_reply() -> None:
+    """The acquire reply carries the goals the servos hold, which a hold or a re-arm may
+    have rewritten after the last servo state the gait saw: the new stream catches up
+    from them at the gait's step."""
+    e = make()
+    t = walking(e)
+    stale = e.sent.copy()
+    e.on_control({"op": "pause", "owner": "stabiliser"}, t)
+    serve(e, t)  # released
+    e.on_servo_state([float(v) for v in stale], None, t, t, [float(v) for v in stale])
+    rewritten = stale.copy()
+    rewritten[4] += 0.4  # a femur that sank while nobody held it, re-armed where it was
+    e.on_control({"op": "resume"}, t + 0.1)
+    assert e.owner_request(t + 0.1) == "acquire"
+    e.on_owner_reply("acquire", {**GRANTED, "goal": [float(v) for v in rewritten],
+                                 "position": [float(v) for v in rewritten]}, "", t + 0.1)
+    _, outs = run(e, t + 0.1, 0.3)
+    seq = np.array([rewritten, *[q for q in outs if q is not None]])
+    step = STEP_FRACTION * envelope.of_model(MODEL).v_max * DT
+    assert len(seq) > 5
+    assert np.max(np.abs(np.diff(seq, axis=0))) <= step + 1e-12

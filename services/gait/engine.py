@@ -382,6 +382,10 @@ class GaitEngine:
             return None
         had = self.servos == "owned"
         self.servos = "owned" if reply["owner"] == SELF else "not_owned"
+        if op == "acquire" and self.servos == "owned" and not had and "goal" in reply:
+            # What the driver compares the new stream's first goal with: fresher than
+            # the last servo state (a hold or a re-arm may have rewritten the goals since).
+            self.goal_held = np.asarray(reply["goal"], dtype=float)
         self.servo_note = reply["reason"]
         renew = op == "acquire" and self.servos == "owned"
         self.next_owner_request = now + (OWNER_RENEW_S if renew else OWNER_RETRY_S)
