@@ -15,7 +15,9 @@ joints and the gait's stance legs.
   after the plate was laid, minus the onset.
 * False alarms: in ``--walk-s`` seconds of walking with each gait (no plate), a
   detection whose foot moved no faster than 0.05 m/s in the truth within 100 ms before
-  to 50 ms after it.
+  to 50 ms after it. Every verdict is counted as well: a foot that really skids in normal
+  walking (feet hopping under a payload at Compliance Slope 32) is no false alarm, but a
+  stabiliser would be called to it.
 
 ``--record DIR`` also writes the recordings the tests replay (tests/data/slips/).
 Prints a Markdown table (p50 / p90 / max latency, false alarms per minute).
@@ -51,7 +53,7 @@ def detect(rec: Recording, params: SlipParams | None = None) -> np.ndarray:
     det = SlipDetector(params or SlipParams())
     out = np.zeros((len(rec.t), 6), dtype=bool)
     for k in range(len(rec.t)):
-        out[k] = det.update(float(rec.t[k]), tips[k], rec.stance[k])[0]
+        out[k] = det.update(float(rec.t[k]), tips[k], rec.stance[k], rec.quat[k])[0]
     return out
 
 
@@ -91,6 +93,13 @@ def false_alarms(rec: Recording, slipping: np.ndarray, t_from: float = 1.0,
             if rec.foot_speed[near, leg].max() < ONSET_SPEED:
                 out.append((leg, t))
     return out
+
+
+def verdicts(slipping: np.ndarray, t: np.ndarray, t_from: float = 1.0) -> int:
+    """Every start of a ``slip.<leg>`` verdict after ``t_from``, false or not (in normal
+    walking: how often a stabiliser would be called to a foot that skids)."""
+    starts = slipping[1:] & ~slipping[:-1] & (t[1:, None] >= t_from)
+    return int(np.sum(starts))
 
 
 def saturations(rec: Recording, t_from: float = 1.0) -> int:
@@ -136,8 +145,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"compliance slope {args.compliance_slope or 'of the model file'}, payload "
           f"{args.payload_kg or 0:g} kg\n")
     print("| robot | slips | detected | latency p50 / p90 / max (ms) | gait | false alarms "
-          "/ min | walked s | at the Torque Limit (servo.<id>.saturated) / min |")
-    print("|---|---|---|---|---|---|---|---|")
+          "/ min | every slip verdict / min | walked s | at the Torque Limit "
+          "(servo.<id>.saturated) / min |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for robot in robots:
         lat: list[float] = []
         n_slips = 0
@@ -156,7 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         for gait in gaits:
             rig = SlipRig(robot, gait=gait, sim_kwargs=sim_kwargs)
             rec = rig.walk(args.walk_s)
-            fa = false_alarms(rec, detect(rec))
+            slipping = detect(rec)
+            fa = false_alarms(rec, slipping)
+            every = verdicts(slipping, rec.t)
             sat = saturations(rec)
             if args.record and gait == "tripod":
                 rec.save(args.record / f"{robot}-walk-{gait}.npz")
@@ -164,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
                     if first else "| | | | ")
             first = False
             print(f"{head}| {gait} | {60.0 * len(fa) / (args.walk_s - 1.0):.2f} "
-                  f"({len(fa)}) | {args.walk_s - 1.0:.0f} | "
+                  f"({len(fa)}) | {60.0 * every / (args.walk_s - 1.0):.2f} ({every}) | "
+                  f"{args.walk_s - 1.0:.0f} | "
                   f"{60.0 * sat / (args.walk_s - 1.0):.2f} ({sat}) |", flush=True)
     print(f"\nwall {time.perf_counter() - t0:.0f} s")
     return 0

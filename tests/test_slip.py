@@ -28,18 +28,22 @@ def _rot_z(a: float) -> np.ndarray:
 
 def _walk(feet_w: np.ndarray, seconds: float, slip_leg: int | None = None,
           slip_from: float = 1.0, slip_speed: float = 0.2, noise: float = 0.0,
-          seed: int = 0):
-    """States of a body moving (forward, yawing) over feet fixed in W; one may slide."""
+          seed: int = 0, skid=None):
+    """States (t, tips in B, IMU quaternion) of a body moving (forward, yawing) over feet
+    fixed in W; one may slide (or ``skid(t, feet)`` moves some)."""
     rng = np.random.default_rng(seed)
     for k in range(int(seconds * RATE)):
         t = k / RATE
         feet = feet_w.copy()
         if slip_leg is not None and t > slip_from:
             feet[slip_leg, 0] += slip_speed * (t - slip_from)
+        if skid is not None:
+            feet = skid(t, feet)
         pos = np.array([0.1 * t, 0.02 * t, 0.1])
-        r = _rot_z(0.2 * t)
-        tips = (feet - pos) @ r  # Rᵀ (p − pos), row-wise
-        yield t, tips + rng.uniform(-noise, noise, tips.shape)
+        yaw = 0.2 * t
+        tips = (feet - pos) @ _rot_z(yaw)  # Rᵀ (p − pos), row-wise
+        quat = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        yield t, tips + rng.uniform(-noise, noise, tips.shape), quat
 
 
 FEET = np.array([[0.2, 0.15, 0], [0.2, -0.15, 0], [0.0, 0.25, 0], [0.0, -0.25, 0],
@@ -52,8 +56,8 @@ TRIPOD = np.array([True, False, False, True, True, False])
 def test_a_sliding_support_foot_is_found_whoever_moves_the_body(leg: int, speed: float) -> None:
     det = SlipDetector()
     first = None
-    for t, tips in _walk(FEET, 2.0, slip_leg=leg, slip_speed=speed, noise=0.001):
-        slipping, v, d = det.update(t, tips, TRIPOD)
+    for t, tips, q in _walk(FEET, 2.0, slip_leg=leg, slip_speed=speed, noise=0.001):
+        slipping, v, d = det.update(t, tips, TRIPOD, q)
         assert not slipping[~TRIPOD].any()
         if t <= 1.0:
             assert not slipping.any(), (t, d)
@@ -71,29 +75,50 @@ def test_a_sliding_support_foot_is_found_whoever_moves_the_body(leg: int, speed:
 
 def test_noise_and_body_motion_alone_are_no_slip() -> None:
     det = SlipDetector()
-    for t, tips in _walk(FEET, 20.0, noise=0.002, seed=3):  # ±2 mm: an AX tick at a long tip
-        assert not det.update(t, tips, np.ones(6, dtype=bool))[0].any()
+    for t, tips, q in _walk(FEET, 20.0, noise=0.002, seed=3):  # ±2 mm: an AX tick at a long tip
+        assert not det.update(t, tips, np.ones(6, dtype=bool), q)[0].any()
 
 
 def test_a_foot_leaving_support_forgets_its_history() -> None:
     det = SlipDetector()
     walk = list(_walk(FEET, 3.0))
-    for t, tips in walk[:100]:
-        det.update(t, tips, TRIPOD)
+    for t, tips, q in walk[:100]:
+        det.update(t, tips, TRIPOD, q)
     # leg 0 lifts, is carried 5 cm forward, lands again: no slip, it was in the air
-    for t, tips in walk[100:150]:
-        det.update(t, tips, TRIPOD & (np.arange(6) != 0))
-    for t, tips in walk[150:]:
+    for t, tips, q in walk[100:150]:
+        det.update(t, tips, TRIPOD & (np.arange(6) != 0), q)
+    for t, tips, q in walk[150:]:
         tips = tips.copy()
         tips[0, 0] += 0.05
-        assert not det.update(t, tips, TRIPOD)[0].any()
+        assert not det.update(t, tips, TRIPOD, q)[0].any()
+
+
+def test_two_feet_skidding_about_a_third_do_not_blame_a_standing_foot() -> None:
+    """Feet 0 and 3 swing about foot 1 (a yawing skid of three feet: their mutual
+    distances stay) while foot 4 stands: the distances to 4 change, and a detector of
+    distances alone blamed 4 (the long robot's ripple gait at slope 32 with a payload).
+    The feet's vectors say 0 and 3 moved: no standing foot is flagged."""
+    four = np.array([True, True, False, True, True, False])
+
+    def skid(t: float, feet: np.ndarray) -> np.ndarray:
+        a = 0.4 * max(0.0, t - 1.0)  # rad about foot 1
+        r = _rot_z(a)
+        out = feet.copy()
+        for i in (0, 3):
+            out[i] = feet[1] + r @ (feet[i] - feet[1])
+        return out
+
+    det = SlipDetector()
+    for t, tips, q in _walk(FEET, 1.6, skid=skid, noise=0.001):
+        slipping = det.update(t, tips, four, q)[0]
+        assert not slipping[[1, 4]].any(), t
 
 
 def test_fewer_than_three_settled_feet_say_nothing() -> None:
     det = SlipDetector(SlipParams())
     two = np.array([True, True, False, False, False, False])
-    for t, tips in _walk(FEET, 2.0, slip_leg=0):
-        slipping, speed, disp = det.update(t, tips, two)
+    for t, tips, q in _walk(FEET, 2.0, slip_leg=0):
+        slipping, speed, disp = det.update(t, tips, two, q)
         assert not slipping.any() and not speed.any() and not disp.any()
 
 
@@ -170,11 +195,11 @@ def test_a_state_read_across_a_host_stall_is_kept_out() -> None:
     10 mm is not a slip."""
     det = SlipDetector()
     walk = list(_walk(FEET, 2.0))
-    for k, (t, tips) in enumerate(walk):
+    for k, (t, tips, q) in enumerate(walk):
         if k == 120:
             t += 0.06
             tips = tips.copy()
             tips[0, 0] += 0.012
         elif k > 120:
             t += 0.06
-        assert not det.update(t, tips, TRIPOD)[0].any(), t
+        assert not det.update(t, tips, TRIPOD, q)[0].any(), t

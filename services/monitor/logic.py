@@ -174,7 +174,8 @@ class StateMonitor:
         # The driver stamps the servo state when it was read: the detector measures its
         # horizon in that clock, free of the network's jitter.
         slipping, slip_speed, _ = self.slip.update(
-            float(servo["t"]), tips, self.slip_candidates(now, support, tips, servo.get("goal")))
+            float(servo["t"]), tips, self.slip_candidates(now, support, tips, servo.get("goal")),
+            quat)
         extra = [f"slip.{LEG_NAMES[i]}" for i in np.flatnonzero(slipping)]
         extra += self.servo_violations(servo)
         extra += self.saturation_violations(servo)

@@ -1,32 +1,36 @@
 """Leg-slip detection from proprioception: a support foot that moves over the ground.
 
-Nothing the PhantomX lacks: the measured joint angles (FK → tips in B) and which legs are
-in support. Feet that stand still on the ground keep their mutual distances whatever the
-body does — the distance between two tips is the same in B and in W — so a support foot
-whose distances to the other support feet change is moving over the ground::
+Nothing the PhantomX lacks: the measured joint angles (FK → tips in B), the IMU's
+orientation and which legs are in support. Rotated by the IMU's orientation, the tips are
+the feet's positions in a frame with W's axes and the body's origin: a foot that stands
+moves there only with the body, by the same −Δb as every other standing foot. So a
+support foot i whose horizontal displacement over the last :attr:`SlipParams.horizon` H
+(or since both feet settled, if later) differs from its partners' is moving over the
+ground::
 
-        j ●───────────● k        d_jk constant: j and k stand
-           \\         /
-       d_ij \\       / d_ik       d_ij and d_ik change: i slides by δ_i, with
-             \\     /             |d_ij(t) − d_ij(t − H)| ≈ |û_ji · δ_i|  (û_ji: unit j → i)
-              ● i ──▶ δ_i
+        Δ(p_i − p_j) = δ_i − δ_j        δ: a foot's own motion over the ground
 
-Per support foot i, the change of d_ij over the last :attr:`SlipParams.horizon` H (or
-since both feet settled, if later) against every other settled support foot j bounds
-|δ_i| from below; least squares over the directions û_ji gives δ_i itself where two or
-more partners span the ground plane. A foot is slipping when |δ_i| exceeds
-:attr:`SlipParams.displacement` and the other feet's mutual distances stayed put (the
-change is i's, not theirs).
+and where the other support feet kept their mutual vectors (their δ agree: they stand),
+the mean of Δ(p_i − p_j) over them is δ_i. A foot is slipping when |δ_i| exceeds
+:attr:`SlipParams.displacement` and the other feet's mutual vectors stayed put (the change
+is i's, not theirs).
+
+Vectors, not distances: the distance between two feet is free of the orientation, but it
+does not change when a foot moves about its partner, and two feet skidding together can
+leave a standing foot's partners at their distances, so that the standing foot is blamed
+(the long robot's ripple gait at Compliance Slope 32 with a payload: 31 such verdicts a
+minute in the rig, none with vectors; ``hexapod bench slip``). Horizontal only: a slip is
+a slide, and the feet's heights carry the legs' compliance under load.
 
 Displacement over a short horizon decides, not a velocity: a velocity from positions
 quantised to the AX's 0.29° (≈ 2 mm at a long tibia's tip) over a few polls is noise
-of several cm/s, while 8 mm is clear of it; and the horizon keeps the slow creep of a
+of several cm/s, while 10 mm is clear of it; and the horizon keeps the slow creep of a
 loaded leg out (the long robot's middle feet splay ≈ 10 mm outward over a stance at
 ≈ 12–30 mm/s, a few mm per horizon), which a displacement since touchdown would add up
 over a wave gait's 4 s stance. ``slip[6]`` reports |δ_i| / H, the foot's mean speed over
 ground across the horizon (m/s).
 
-Pure numpy; one call per state (services/monitor/logic.py).
+Pure Python floats; one call per state (services/monitor/logic.py).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,7 +61,7 @@ class SlipParams:
     # Above the tips' quantisation (≈ 2 mm) and a horizon's creep; reached within
     # ≈ 50 ms by a plate slip (0.15–0.5 m/s).
     displacement: float = 0.010  # m
-    # The other support feet must agree with each other to within this, or i's change be
+    # The other support feet's mutual vectors must agree to within this, or i's change be
     # three times theirs (else the change is not attributable to one foot).
     consistency: float = 0.004  # m
     # A faster path for a foot that is clearly under way: a smaller displacement that
@@ -64,7 +69,6 @@ class SlipParams:
     fast_displacement: float = 0.006  # m
     rising: int = 3
     rising_speed: float = 0.15  # m/s
-    min_conditioning: float = 0.3  # smallest singular value of the û_ji for least squares
     # A foot in the last part of its stance is left out: as the other feet take the load
     # it unloads and scuffs (10–16 mm on the long robot, truth speeds up to 0.2 m/s)
     # just before it lifts — harmless, and a reaction to it would stop every step. The
@@ -112,10 +116,16 @@ class SlipDetector:
         self._disp.clear()
         self._last_t = None
 
-    def update(self, t: float, tips: np.ndarray | list, support: np.ndarray | list
+    def update(self, t: float, tips: np.ndarray | list, support: np.ndarray | list,
+               quat: Sequence[float] | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One state: the tips in B (6, 3), the legs in support, the IMU's orientation
+        body → world (w, x, y, z; None: B's axes are taken for W's, as for a body that
+        does not turn)."""
         p = self.params
         rows = tips.tolist() if isinstance(tips, np.ndarray) else [list(r) for r in tips]
+        if quat is not None:
+            rows = _rotated(quat, rows)
         sup = [bool(v) for v in support]
         since, stance_s = self._since, self._stance_s
         for i in range(N_LEGS):
@@ -179,8 +189,8 @@ class SlipDetector:
 
     def _culprit(self, t: float, legs: list[int]
                  ) -> tuple[int | None, float, dict[int, float]]:
-        """The leg whose partners stayed together, and its displacement, if it explains
-        the changes of the mutual distances (module docstring); and every leg's own
+        """The leg whose partners stood together, and its displacement, if it explains
+        the changes of the feet's mutual vectors (module docstring); and every leg's own
         change."""
         p = self.params
         times, hist = self._times, self._tips
@@ -199,44 +209,26 @@ class SlipDetector:
                 cache[key] = _mean([hist[j][i] for j in span])
             return cache[key]
 
-        change: dict[tuple[int, int], float] = {}
+        # Δ(p_i − p_j), horizontal, over the pair's horizon: H, or since the later of the
+        # two settled.
+        change: dict[tuple[int, int], tuple[float, float]] = {}
         for a_, i in enumerate(legs):
             for j in legs[a_ + 1:]:
-                # The pair's reference: H ago, or when the later of the two settled.
                 k = min(bisect.bisect_left(times, max(settled[i], settled[j], t - p.horizon)
                                            - 1e-9), last)
-                change[i, j] = change[j, i] = (_dist(now[i], now[j])
-                                               - _dist(ref(k, i), ref(k, j)))
-        normal = _normal([now[i] for i in legs])
-        e1, e2 = _basis(normal)
-        c2 = p.min_conditioning ** 2
+                ri, rj = ref(k, i), ref(k, j)
+                dx = (now[i][0] - now[j][0]) - (ri[0] - rj[0])
+                dy = (now[i][1] - now[j][1]) - (ri[1] - rj[1])
+                change[i, j] = (dx, dy)
+                change[j, i] = (-dx, -dy)
         best: tuple[float, float, int] | None = None  # (mutual, −mag, leg)
         mags: dict[int, float] = {}
         for i in legs:
             others = [j for j in legs if j != i]
-            mag = max(abs(change[i, j]) for j in others)  # ≤ |δ_i|: never noise-amplified
-            # δ_i by least squares over the directions û_ji in the ground plane (the
-            # plane's normal is not observable and must not amplify noise), where both
-            # directions are well conditioned (eigenvalues of UᵀU ≥ c²).
-            saa = sab = sbb = ba = bb = 0.0
-            for j in others:
-                d = [now[i][0] - now[j][0], now[i][1] - now[j][1], now[i][2] - now[j][2]]
-                norm = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) or 1e-9
-                ua = (d[0] * e1[0] + d[1] * e1[1] + d[2] * e1[2]) / norm
-                ub = (d[0] * e2[0] + d[1] * e2[1] + d[2] * e2[2]) / norm
-                e = change[i, j]
-                saa += ua * ua
-                sab += ua * ub
-                sbb += ub * ub
-                ba += ua * e
-                bb += ub * e
-            half_tr = 0.5 * (saa + sbb)
-            root = math.sqrt(max(0.25 * (saa - sbb) ** 2 + sab * sab, 0.0))
-            if half_tr - root >= c2:
-                det = saa * sbb - sab * sab
-                da, db = (sbb * ba - sab * bb) / det, (saa * bb - sab * ba) / det
-                mag = max(mag, math.hypot(da, db))
-            mutual = max((abs(change[j, k]) for a_, j in enumerate(others)
+            n = len(others)
+            mag = math.hypot(sum(change[i, j][0] for j in others) / n,
+                             sum(change[i, j][1] for j in others) / n)
+            mutual = max((math.hypot(*change[j, k]) for a_, j in enumerate(others)
                           for k in others[a_ + 1:]), default=0.0)
             mags[i] = mag
             cand = (mutual, -mag, i)
@@ -255,31 +247,13 @@ def _mean(points: list[list[float]]) -> list[float]:
             sum(q[2] for q in points) / k]
 
 
-def _dist(a: list[float], b: list[float]) -> float:
-    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
-
-
-def _normal(points: list[list[float]]) -> list[float]:
-    """Unit normal of the feet's plane (the fan of triangles from the first, summed)."""
-    o = points[0]
-    nx = ny = nz = 0.0
-    for a, b in zip(points[1:], points[2:], strict=False):
-        ax, ay, az = a[0] - o[0], a[1] - o[1], a[2] - o[2]
-        bx, by, bz = b[0] - o[0], b[1] - o[1], b[2] - o[2]
-        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-        if cz < 0.0:  # fans may turn either way: keep them pointing up in B
-            cx, cy, cz = -cx, -cy, -cz
-        nx, ny, nz = nx + cx, ny + cy, nz + cz
-    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
-    return [0.0, 0.0, 1.0] if norm < 1e-12 else [nx / norm, ny / norm, nz / norm]
-
-
-def _basis(n: list[float]) -> tuple[list[float], list[float]]:
-    """Two unit vectors spanning the plane ⊥ n."""
-    ax = [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0]
-    d = ax[0] * n[0] + ax[1] * n[1] + ax[2] * n[2]
-    e1 = [ax[0] - d * n[0], ax[1] - d * n[1], ax[2] - d * n[2]]
-    k = math.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
-    e1 = [e1[0] / k, e1[1] / k, e1[2] / k]
-    e2 = [n[1] * e1[2] - n[2] * e1[1], n[2] * e1[0] - n[0] * e1[2], n[0] * e1[1] - n[1] * e1[0]]
-    return e1, e2
+def _rotated(q: Sequence[float], rows: list[list[float]]) -> list[list[float]]:
+    """R(q)·p for each row (q = w, x, y, z, normalised here)."""
+    w, x, y, z = (float(v) for v in q)
+    k = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
+    w, x, y, z = w / k, x / k, y / k, z / k
+    r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return [[r00 * a + r01 * b + r02 * c, r10 * a + r11 * b + r12 * c,
+             r20 * a + r21 * b + r22 * c] for a, b, c in rows]
