@@ -46,14 +46,23 @@ ONSET_SPEED = 0.05  # m/s (the issue's definition of a slip in sim/truth)
 ONSET_SLIDE = 0.010  # m a contact run must slide to count as a slip
 
 
-def detect(rec: Recording, params: SlipParams | None = None) -> np.ndarray:
-    """(n, 6) bool: the detector's verdict per state, fed as the monitor feeds it."""
+def detect(rec: Recording, params: SlipParams | None = None,
+           cost: list[float] | None = None) -> np.ndarray:
+    """(n, 6) bool: the detector's verdict per state, fed as the monitor feeds it (tips
+    and quaternions as Python lists, as the monitor has them); ``cost`` collects the
+    seconds of each call."""
     model = load_model(rec.robot)
-    tips = tips_in_body(model, rec.joints)
+    tips = tips_in_body(model, rec.joints).tolist()
+    quats = rec.quat.tolist()
+    stance = rec.stance.tolist()
     det = SlipDetector(params or SlipParams())
     out = np.zeros((len(rec.t), 6), dtype=bool)
+    clock = time.perf_counter
     for k in range(len(rec.t)):
-        out[k] = det.update(float(rec.t[k]), tips[k], rec.stance[k], rec.quat[k])[0]
+        t0 = clock()
+        out[k] = det.update(float(rec.t[k]), tips[k], stance[k], quats[k])[0]
+        if cost is not None:
+            cost.append(clock() - t0)
     return out
 
 
@@ -148,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
           "/ min | every slip verdict / min | walked s | at the Torque Limit "
           "(servo.<id>.saturated) / min |")
     print("|---|---|---|---|---|---|---|---|---|")
+    costs: list[float] = []
     for robot in robots:
         lat: list[float] = []
         n_slips = 0
@@ -166,7 +176,9 @@ def main(argv: list[str] | None = None) -> int:
         for gait in gaits:
             rig = SlipRig(robot, gait=gait, sim_kwargs=sim_kwargs)
             rec = rig.walk(args.walk_s)
-            slipping = detect(rec)
+            cost: list[float] = []
+            slipping = detect(rec, cost=cost)
+            costs.extend(cost)
             fa = false_alarms(rec, slipping)
             every = verdicts(slipping, rec.t)
             sat = saturations(rec)
@@ -179,7 +191,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"({len(fa)}) | {60.0 * every / (args.walk_s - 1.0):.2f} ({every}) | "
                   f"{args.walk_s - 1.0:.0f} | "
                   f"{60.0 * sat / (args.walk_s - 1.0):.2f} ({sat}) |", flush=True)
-    print(f"\nwall {time.perf_counter() - t0:.0f} s")
+    print(f"\ndetector cost per state (normal walking, Python floats): median "
+          f"{np.median(costs) * 1e6:.0f} µs, p99 {np.percentile(costs, 99) * 1e6:.0f} µs over "
+          f"{len(costs)} states")
+    print(f"wall {time.perf_counter() - t0:.0f} s")
     return 0
 
 
