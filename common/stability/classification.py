@@ -138,6 +138,10 @@ class Classification:
 def _orientation(orientation) -> tuple[Point, tuple[float, float, float]]:
     """(up in B, (roll, pitch, yaw)) of R_world_body (3×3), (roll, pitch, yaw) or a
     quaternion (w, x, y, z), body → world."""
+    if isinstance(orientation, (list, tuple)) and len(orientation) == 4:
+        # the monitor's quaternion, once per state: no array, one matrix
+        R = Scalar.quat_to_matrix(Scalar.quat_normalize(orientation))
+        return _up_rpy(R[2], Scalar.matrix_to_rpy(R))
     o = np.asarray(orientation, dtype=float)
     if o.shape == (3, 3):
         R = o.tolist()
@@ -146,11 +150,16 @@ def _orientation(orientation) -> tuple[Point, tuple[float, float, float]]:
         rpy = tuple(o.tolist())
         up = Scalar.rpy_to_up(rpy)
     elif o.shape == (4,):
-        q = Scalar.quat_normalize(o.tolist())
-        up, rpy = Scalar.quat_to_up(q), Scalar.quat_to_rpy(q)
+        R = Scalar.quat_to_matrix(Scalar.quat_normalize(o.tolist()))
+        up, rpy = R[2], Scalar.matrix_to_rpy(R)
     else:
         raise ValueError("orientation: expected a 3×3 rotation, (roll, pitch, yaw) or a "
                          f"quaternion (w, x, y, z), got shape {o.shape}")
+    return _up_rpy(up, rpy)
+
+
+def _up_rpy(up: Sequence[float], rpy: Sequence[float]
+            ) -> tuple[Point, tuple[float, float, float]]:
     ux, uy, uz = up
     un = math.sqrt(ux * ux + uy * uy + uz * uz)
     if not (math.isfinite(un) and un > 0.0 and all(map(math.isfinite, rpy))):
