@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.model import N_LEGS
+from common.rotations import Scalar
 
 
 @dataclass(frozen=True)
@@ -248,12 +249,8 @@ def _mean(points: list[list[float]]) -> list[float]:
 
 
 def _rotated(q: Sequence[float], rows: list[list[float]]) -> list[list[float]]:
-    """R(q)·p for each row (q = w, x, y, z, normalised here)."""
-    w, x, y, z = (float(v) for v in q)
-    k = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / k, x / k, y / k, z / k
-    r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
-    r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
-    r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    """R(q)·p for each row (q = w, x, y, z, body → world)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Scalar.quat_to_matrix(
+        Scalar.quat_normalize(q))
     return [[r00 * a + r01 * b + r02 * c, r10 * a + r11 * b + r12 * c,
              r20 * a + r21 * b + r22 * c] for a, b, c in rows]
