@@ -303,3 +303,72 @@ def test_the_gaits_goals_on_a_steep_slope_stay_inside_the_drivers_safe_ranges(
                            (0.0, float(gen.tilt[1]), 0.0), out.stance)
     assert worst <= 1e-9, f"{math.degrees(worst):.2f}° outside a safe range"
     assert gen.odometry[0] > 1.0  # and it walks on
+
+
+def test_levelling_turn_brings_a_tilted_body_back_and_ignores_small_errors() -> None:
+    import numpy as np
+
+    from common.rotations import matrix_to_rpy, rpy_to_matrix
+    from services.gait.generator import LEVEL_DEADBAND, LEVEL_RATE, levelling_turn
+
+    assert levelling_turn(np.array([0.4 * LEVEL_DEADBAND, -0.9 * LEVEL_DEADBAND]), 0.02) is None
+    assert levelling_turn(np.array([math.nan, 0.0]), 0.02) is None
+    # a body 4° nose-down and 2° rolled, feet still in W: each turn applied to the tips is
+    # the body turning by the turn's transpose-inverse, R ← R·ΔR (the docstring's rule)
+    r = rpy_to_matrix((2 * DEG, 4 * DEG, 0.0))
+    err = []
+    for _ in range(200):
+        rpy = np.asarray(matrix_to_rpy(r))[:2]
+        err.append(float(np.max(np.abs(rpy))))
+        turn = levelling_turn(rpy, 0.02)
+        if turn is None:
+            break
+        step = np.degrees(np.abs(np.asarray(matrix_to_rpy(turn))[:2]))
+        assert np.all(step <= math.degrees(LEVEL_RATE) * 0.02 + 1e-9)
+        r = r @ turn
+    assert err[0] == pytest.approx(4 * DEG, rel=1e-3)
+    assert err[-1] <= LEVEL_DEADBAND + 1e-9  # back within the dead band
+    assert all(b <= a + 1e-12 for a, b in zip(err, err[1:], strict=False))
+
+
+def test_attitude_feedback_turns_the_stance_feet_so_the_body_levels() -> None:
+    """The gait walking on flat ground sees the body pitched 3° (a foot landed high): with
+    attitude feedback its stance tips turn so that, feet still in W, the body comes level;
+    without it, or with a stale attitude, they do not turn."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from common.rotations import matrix_to_rpy, rpy_to_matrix
+    from services.gait.generator import GaitGenerator
+    from services.gait.params import default_params
+
+    model = load_model("phantomx")
+
+    def run(feedback: bool, fresh: bool) -> float:
+        gen = GaitGenerator(model, replace(default_params(model), terrain=True,
+                                           attitude_feedback=feedback))
+        gen.set_goal(1.0, 0.0)
+        r = rpy_to_matrix((0.0, 3 * DEG, 0.0))  # the body's attitude (B → level)
+        for k in range(60):
+            before = gen.tips.copy()
+            stance = gen.stance.copy()
+            if fresh or k == 0:
+                gen.observe_ground(gen.tips, (*matrix_to_rpy(r)[:2], 0.0), [True] * 6)
+            gen.tick(0.02)
+            stance &= gen.stance  # feet down before and after: a lift-off is no turn
+            if stance.sum() < 3:  # the tripods swapped in this tick
+                continue
+            # the turn of the stance tips this tick (besides the walk's own translation,
+            # which keeps the tips' shape), taken as the body's: tips' = ΔRᵀ·tips
+            a, b = before[stance], gen.tips[stance]
+            a, b = a - a.mean(axis=0), b - b.mean(axis=0)
+            u, _, vt = np.linalg.svd(a.T @ b)  # Kabsch: b ≈ a @ dr.T
+            dr = (u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt).T
+            r = r @ dr.T
+        return float(abs(matrix_to_rpy(r)[1]))
+
+    assert run(True, True) < 0.6 * DEG  # levelled from 3° within 1.2 s (gain 2/s)
+    assert run(False, True) == pytest.approx(3 * DEG, abs=0.05 * DEG)
+    # one attitude seen at the start is acted on for LEVEL_MAX_AGE only, then no more
+    assert run(True, False) == pytest.approx(3 * DEG * math.exp(-2.0 * 0.1), abs=0.1 * DEG)

@@ -63,6 +63,15 @@ GROUND_ALPHA = 0.2
 # How fast the deliberate tilt follows the ground (rad/s): 2° per swing of the standard
 # robot, slow next to the IMU's and the monitor's rates, so the body turns with its feet.
 TILT_RATE = math.radians(4.0)
+# Attitude feedback (GaitGenerator._level_body): the stance feet turn the body towards the
+# commanded attitude at LEVEL_GAIN times its error (1/s), at most LEVEL_RATE, ignoring
+# errors within LEVEL_DEADBAND (the IG-500N's noise and the AX's quantisation at the tips:
+# a body that dithers by a tick loads the servos for nothing) and attitudes older than
+# LEVEL_MAX_AGE of generator time (the monitor's states come at the servo rate, ~100 Hz).
+LEVEL_GAIN = 2.0
+LEVEL_RATE = math.radians(10.0)
+LEVEL_DEADBAND = math.radians(0.5)
+LEVEL_MAX_AGE = 0.1
 # Touchdown heights tried, as fractions of the way from the nominal plane to the ground.
 TOUCHDOWN_FRACTIONS = (1.0, 0.75, 0.5, 0.25, 0.0)
 # Touchdown sensing (services/gait/touchdown.py): a swing is watched from this fraction of
@@ -160,6 +169,7 @@ class GaitGenerator:
         self.legs = [LegAgent() for _ in range(N_LEGS)]
         self.ground: np.ndarray | None = None  # (a, b): ground z = a·x + b·y + c, level frame
         self.tilt = np.zeros(2)  # deliberate roll, pitch of U (the planning frame) vs level
+        self.attitude: tuple[float, float, float] | None = None  # roll, pitch seen, at _t
         self.memory = FootholdMemory()
         self._lift = np.zeros(N_LEGS)  # swing apex above the higher end, per leg
         self.pose = BodyPose()  # in force
@@ -363,6 +373,7 @@ class GaitGenerator:
         # the stance handed over stands level, or at the deliberate tilt it was given
         self.tilt = (np.zeros(2) if tilt is None
                      else np.array([float(tilt[0]), float(tilt[1])], dtype=float))
+        self.attitude = None
 
     def set_pose(self, pose: BodyPose) -> str | None:
         """Move the body to ``pose`` smoothly (services/gait/pose.py), or say why not (it
@@ -522,6 +533,8 @@ class GaitGenerator:
         if sup.sum() < 3:
             return
         roll, pitch = (float(v) for v in np.asarray(rpy, dtype=float).reshape(-1)[:2])
+        if math.isfinite(roll) and math.isfinite(pitch):
+            self.attitude = (roll, pitch, self._t)
         r = rpy_to_matrix((roll, pitch, 0.0))  # B → level frame, yaw-free
         p = np.asarray(tips, dtype=float).reshape(N_LEGS, 3)[sup] @ r.T
         a = np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
@@ -571,6 +584,25 @@ class GaitGenerator:
             return
         self.tips = trial
         self.tilt = new
+
+    def _level_body(self, dt: float) -> None:
+        """Attitude feedback (GaitParams.attitude_feedback): turn the stance feet about the
+        body's centre so that the body turns towards the commanded attitude — the tilt and
+        the pose's roll and pitch — by :func:`levelling_turn` of the IMU's error; not when
+        a stance foot would leave the legs' reach or the attitude seen is stale."""
+        if (self.params is None or not self.params.attitude_feedback
+                or self.attitude is None or self._t - self.attitude[2] > LEVEL_MAX_AGE):
+            return
+        want = self.tilt + np.array([self.pose.roll, self.pose.pitch])
+        turn = levelling_turn(np.array(self.attitude[:2]) - want, dt)
+        if turn is None:
+            return
+        stance = self.stance
+        trial = self.tips.copy()
+        trial[stance] = trial[stance] @ turn
+        ok = np.asarray(ik_body(self.model, posed_tips(trial, self.pose), safe=True)[1])
+        if np.all(ok[stance]):
+            self.tips = trial
 
     def _touchdown(self, i: int, v: np.ndarray) -> np.ndarray:
         d = stance_displacement(self.nominal[i : i + 1], v, self.t_stance)[0]
@@ -725,6 +757,7 @@ class GaitGenerator:
         v = v * self._governor(v, rem_stance, stays)
         self.velocity = v
         self._update_tilt(dt)
+        self._level_body(dt)
 
         # body motion this tick, in the old body frame (dead reckoning of the command)
         step = BodyStep(v[0] * dt, v[1] * dt, v[2] * dt)
@@ -835,3 +868,18 @@ class GaitGenerator:
             pose=np.array(self.pose.as_list()),
             tilt=self.tilt.copy(),
         )
+
+
+def levelling_turn(error: np.ndarray, dt: float, gain: float = LEVEL_GAIN,
+                   rate: float = LEVEL_RATE, deadband: float = LEVEL_DEADBAND
+                   ) -> np.ndarray | None:
+    """The turn of the stance tips (B, row vectors: ``tips @ turn``) that turns a body whose
+    roll and pitch are ``error`` (rad) off the commanded ones back by ``gain·error·dt``, at
+    most ``rate·dt`` per axis; None within the dead band. The feet stand still in W, so
+    tips seen from a body turned by ΔR are ΔRᵀ·p: with ΔR the turn by −gain·error·dt,
+    ``p @ ΔR`` in row form."""
+    e = np.asarray(error, dtype=float).reshape(2)
+    if not np.all(np.isfinite(e)) or float(np.max(np.abs(e))) <= deadband:
+        return None
+    d = np.clip(-gain * e * dt, -rate * dt, rate * dt)
+    return rpy_to_matrix((float(d[0]), float(d[1]), 0.0))

@@ -59,8 +59,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--step-height", type=float, default=None, help="m")
     p.add_argument("--cycle-time", type=float, default=None, help="s")
     p.add_argument("--level-footholds", action="store_true",
-                   help="footholds on the observed ground with the body level (the "
-                   "stabiliser turns this on when it first hands the servos back)")
+                   help="footholds on the observed ground, and the body's attitude held "
+                   "at the commanded one against the IMU while walking (the stabiliser "
+                   "turns the footholds alone on when it first hands the servos back)")
     p.add_argument("--dead-reckoning", action="store_true",
                    help="odometry from the commanded motion only (no leg odometry)")
     p.add_argument("--timing-log", metavar="FILE", default=None,
@@ -78,6 +79,7 @@ def main(argv: list[str]) -> int:
                                    ("cycle_time", args.cycle_time)) if v is not None}
     try:
         params = replace(default_params(model, args.gait), terrain=args.level_footholds,
+                         attitude_feedback=args.level_footholds,
                          **overrides)
         generator = GaitGenerator(model, params=params, body_planner=BodyTrajectoryPlanner())
         engine = GaitEngine(model, generator, args.rate, LegOdometry(not args.dead_reckoning))

@@ -53,6 +53,11 @@ class GaitParams:
     # "keep the body level" of §9.2; the stabiliser turns it on when it hands the servos
     # back (set_nominal level=True). Off, or before any observation: on the nominal plane.
     terrain: bool = False
+    # The body's attitude held at the commanded one (the deliberate tilt plus the pose) by
+    # turning the stance feet against the IMU's error (GaitGenerator._level_body): a foot
+    # that met the ground early or sank tilts the body, and nothing else brings it back
+    # while walking. Needs ``terrain`` (the attitude comes with the ground observations).
+    attitude_feedback: bool = False
 
     def __post_init__(self) -> None:
         gait_schedule(self.gait)
