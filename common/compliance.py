@@ -116,3 +116,57 @@ class CarriedLoad:
     def applied(self) -> np.ndarray:
         """(6, 3): the offset in the last command."""
         return self.weight[:, None] * self.offset
+
+
+# The load governor (LoadGovernor): a joint whose Present Load is at this fraction of full
+# scale, pushed further the way it pushes, is given no more error than it has, shrunk by
+# GOVERN_SHRINK per command until its load falls below; the ceiling then grows back by
+# GOVERN_GROW per command. 0.85 is below the AX-18A's power-on Torque Limit (983 / 1023 =
+# 0.96 of full scale), at which the overload alarm's timer runs (services/sim/physics.py),
+# and above what the femurs read standing and walking at the defaults (the monitor's
+# SATURATED_LOAD note: 0.9–0.95 at worst, with slope 32 and a payload).
+GOVERN_LOAD = 0.85
+GOVERN_SHRINK = 0.8
+GOVERN_GROW = 1.25
+GOVERN_OPEN = 1.0  # rad: a ceiling grown past this is no ceiling
+
+
+class LoadGovernor:
+    """Commands that yield where a servo is at its Torque Limit instead of latching its
+    overload alarm.
+
+    An AX at its Torque Limit for the overload time shuts its output down (Alarm Shutdown),
+    and the leg goes limp: the load it carried falls on the others at once, and the servo
+    stays off until re-armed. A commander that keeps asking such a joint for more than it
+    gives gets exactly that. This one, per command, caps the error (command − present) of
+    each joint pushing at GOVERN_LOAD or more, in the direction it pushes, at the error it
+    holds now shrunk by GOVERN_SHRINK: the joint yields a little each period (the body
+    sags over that leg, a slipping foot is pushed less) until its load is below the cap,
+    and the load goes to the other legs gradually rather than all at once after an alarm.
+    Commands the other way (lifting a loaded leg) are never held back. The sign of the AX's
+    Present Load is the sign of goal − present position (measured on the rig's recordings:
+    every state with |load| > 0.3)."""
+
+    def __init__(self, n: int = 18) -> None:
+        self.ceiling = np.full(n, np.inf)
+
+    def reset(self) -> None:
+        self.ceiling[:] = np.inf
+
+    def apply(self, command: np.ndarray, held: np.ndarray, present: np.ndarray,
+              load: np.ndarray) -> np.ndarray:
+        """The joints to send for ``command``: ``held`` the goals the servos hold now (the
+        last command), ``present`` and ``load`` the newest measured positions (rad) and
+        Present Loads (−1..1)."""
+        q = np.asarray(command, dtype=float)
+        pres = np.asarray(present, dtype=float)
+        lo = np.asarray(load, dtype=float)
+        holding = np.asarray(held, dtype=float) - pres
+        s = np.sign(lo)
+        at_cap = (np.abs(lo) >= GOVERN_LOAD) & (s * holding > 0.0)
+        grown = self.ceiling * GOVERN_GROW
+        self.ceiling = np.where(at_cap, np.abs(holding) * GOVERN_SHRINK,
+                                np.where(grown > GOVERN_OPEN, np.inf, grown))
+        e = q - pres
+        over = (s != 0.0) & (s * e > self.ceiling)
+        return np.where(over, pres + s * np.where(over, self.ceiling, 0.0), q)

@@ -87,3 +87,43 @@ def test_a_carried_offset_never_pushes_a_command_out_of_its_safe_range() -> None
     np.testing.assert_allclose(cmd[:, 0], 0.98)  # coxae carry nothing
     q = compliance.apply(np.zeros(18), np.full(18, 0.5), ranges[:, 0], ranges[:, 1])
     np.testing.assert_allclose(q, 0.5)  # inside: untouched
+
+
+def test_the_load_governor_keeps_a_servo_off_its_torque_limit_by_yielding() -> None:
+    """A joint against an outside torque beyond its Torque Limit (a foot sliding away, a
+    body too heavy): asked for its goal without the governor it sits at the limit for
+    good, so the AX would latch its overload; with it, the joint yields and never stays
+    at the limit for more than a few commands in a row."""
+    limit, k, ext = 0.96, 12.0, 1.3  # load = k·error up to the limit; outside torque
+
+    def run(governed: bool) -> tuple[int, float]:  # (longest run at the limit, position)
+        gov = compliance.LoadGovernor(1)
+        goal, pos = np.array([0.1]), np.array([0.0])
+        longest = run_ = 0
+        for _ in range(100):  # 2 s at 50 Hz
+            load = np.clip(k * (goal - pos), -limit, limit)
+            run_ = run_ + 1 if abs(load[0]) >= limit - 1e-9 else 0
+            longest = max(longest, run_)
+            pos = pos - 0.004 * np.sign(ext - abs(load[0]))  # back-driven: it gives less
+            goal = gov.apply(np.array([0.1]), goal, pos, load) if governed else goal
+        return longest, float(pos[0])
+
+    stuck, _ = run(False)
+    assert stuck == 100  # at its limit throughout: an overload
+    longest, _ = run(True)
+    assert longest <= 3  # it yields: its load falls below the limit within a few commands
+
+
+def test_the_load_governor_passes_what_is_not_at_its_limit_and_opens_again() -> None:
+    gov = compliance.LoadGovernor(3)
+    present = np.zeros(3)
+    held = np.array([0.1, 0.1, -0.1])
+    load = np.array([0.96, 0.5, -0.96])
+    out = gov.apply(np.array([0.3, 0.3, 0.2]), held, present, load)
+    assert out[0] == 0.1 * compliance.GOVERN_SHRINK  # at its limit: held back
+    assert out[1] == 0.3  # below the cap: as asked
+    assert out[2] == 0.2  # at its limit, but asked the other way: as asked
+    # below the cap from now on: the ceiling grows back, then is gone
+    for _ in range(40):
+        out = gov.apply(np.array([0.3, 0.3, 0.2]), out, present, np.zeros(3))
+    assert out[0] == 0.3 and np.all(np.isinf(gov.ceiling))

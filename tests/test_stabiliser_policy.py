@@ -809,3 +809,42 @@ def test_a_leg_at_its_torque_limit_is_unloaded_like_a_slipping_one() -> None:
     w2.advance(0.1)
     w2.state(violations=(f"servo.{femur}.saturated",), seq=8)
     assert rec2.firsts == [([], []), ([1], [])]
+
+
+def test_commands_yield_at_a_servos_torque_limit_instead_of_pushing_on() -> None:
+    """A joint whose state shows it at the AX's Torque Limit, pushing the way the stream
+    goes on asking, is held back towards where it stands (common.compliance.LoadGovernor):
+    its error shrinks every command instead of holding the overload timer's condition;
+    the other joints stream as planned, and the log says which servo yields, once."""
+    rec = FakeRecoveries(n=60, step=0.3)  # every joint moving +0.3 rad over 1.2 s
+    w = World(recoveries=rec)
+    hand_over(w, violations=("orientation.roll",))
+    w.advance(0.2)
+    femur = 4  # front_right's femur
+    held = np.asarray(w.commands[-1].position)
+    present = held.copy()
+    present[femur] -= 0.12  # 7° below its goal, at its limit
+    load = [0.0] * 18
+    load[femur] = 0.96
+    logs: list[Any] = []
+    for k in range(10):
+        m = state(joints=present, violations=("orientation.roll",), seq=8 + k, t=w.now)
+        m["load"] = list(load)
+        logs += w.take(w.p.on_state(m, w.now, w.now))
+        before = len(w.commands)
+        logs += w.advance(0.02)
+        sent = [c for c in w.commands[before:]]
+        assert sent
+        err = sent[-1].position[femur] - present[femur]
+        plan = rec.firsts and w.p.ep.last[femur] - present[femur]
+        assert err < 0.12 * 0.8 ** (k + 1) + 1e-9 < plan  # shrinking, below the plan
+        others = [j for j in range(18) if j != femur]
+        assert np.allclose(np.asarray(sent[-1].position)[others], w.p.ep.last[others])
+    said = [a for a in logs if isinstance(a, pol.Log) and "Torque Limit" in a.text]
+    assert len(said) == 1 and str(IDS[femur]) in said[0].text
+    # lifting that leg (a command the other way) is never held back
+    g = w.p.governor
+    q = present.copy()
+    q[femur] -= 0.3
+    out = g.apply(q, np.asarray(w.commands[-1].position), present, np.asarray(load))
+    assert out[femur] == pytest.approx(q[femur])

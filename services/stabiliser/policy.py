@@ -51,6 +51,11 @@ What a critical state calls for
   again it is lifted and re-placed;
 * otherwise the feet-fixed recovery, re-stepping, or p_s (plans.py).
 
+Every command of a recovery goes out through the load governor
+(common.compliance.LoadGovernor): a joint the newest state shows at its Torque Limit,
+pushed further the way it pushes, yields towards where it stands instead of holding the
+overload alarm's condition until the AX shuts it down.
+
 Every servo limp with no alarm is torque off (power-on, before the gait's first goal, or
 an operator's ``servo/torque {enable: false}``), not a fault: it is not acted on.
 
@@ -258,7 +263,9 @@ class Episode:
     # the acquire reply's goals the servos hold and their positions (common/compliance)
     held: tuple[np.ndarray, np.ndarray] | None = None
     carried: np.ndarray = field(default_factory=lambda: np.zeros(18))
-    last: np.ndarray | None = None  # the last goal streamed in this recovery
+    last: np.ndarray | None = None  # the last goal streamed in this recovery (as planned)
+    sent_q: np.ndarray | None = None  # that goal as sent (the load governor's, if it acted)
+    governed: set[int] = field(default_factory=set)  # joints the governor held back
     last_t: float = -math.inf  # the time that goal was stamped with
     replans: int = 0  # times a state during the recovery made it plan again
 
@@ -276,6 +283,7 @@ class StabiliserPolicy:
         self.load_bound = compliance.full_error(model.servos.compliance_margin)
         self.range_lo, self.range_hi = np.asarray(self.env.ranges, dtype=float).T
         self.alive: set[str] = set()
+        self.governor = compliance.LoadGovernor()
         self.phase = Phase.IDLE
         self.ep: Episode | None = None
         self.quiet_until = -math.inf
@@ -352,7 +360,7 @@ class StabiliserPolicy:
         self.ep = Episode(state=m, rx=rx, trigger=new, first_rx=ep.first_rx,
                           attempt=ep.attempt, gait=ep.gait, paused_t=now, acquired_t=now,
                           owned=True, held=ep.held, last=ep.last, last_t=ep.last_t,
-                          replans=ep.replans + 1)
+                          sent_q=ep.sent_q, governed=ep.governed, replans=ep.replans + 1)
         self.phase = Phase.READY
         self.deadline = now + PLAN_WAIT_S
         return [Log("warning", f"{what} during the recovery: planned again from state "
@@ -497,6 +505,7 @@ class StabiliserPolicy:
             return [self._event("critical", now, **base), self._event("observed", now, **base),
                     log]
         self.ep = ep = Episode(state=m, rx=rx, trigger=trig, first_rx=rx)
+        self.governor.reset()
         out: list[Action] = []
         # The pause goes first: it is on its way while the recovery is planned (tick).
         if "gait" in self.alive:
@@ -609,7 +618,12 @@ class StabiliserPolicy:
             # them is caught up at the stream's speed, never in one step.
             step = self.speed(self.model) / self.rate
             qa = limit_step(ep.last, target, step)
-            q = [float(v) for v in qa]
+            qg, note = self._governed(qa, now)
+            if note is not None:
+                out.append(note)
+            if ep.sent_q is not None:  # a yielding joint keeps the stream's speed too
+                qg = limit_step(ep.sent_q, qg, step)
+            q = [float(v) for v in qg]
             bad = envelope.check_pose(self.env, q)
             if bad is not None:
                 return self._fail("stream", f"a recovery sample leaves the safety envelope: "
@@ -618,6 +632,7 @@ class StabiliserPolicy:
             out.append(Command(tuple(q), ep.t0 + tick / self.rate, self.seq))
             ep.sent = tick + 1
             ep.last = qa
+            ep.sent_q = np.asarray(q)
             ep.last_t = ep.t0 + tick / self.rate
             caught_up = ep.sent >= n and bool(np.allclose(qa, target, atol=1e-12))
             if not ep.first_sent:
@@ -626,6 +641,28 @@ class StabiliserPolicy:
         if caught_up:
             out += self._stream_done(now)
         return out
+
+    def _governed(self, q: np.ndarray, now: float) -> tuple[np.ndarray, Log | None]:
+        """``q`` as the load governor lets it out (common.compliance.LoadGovernor): a
+        joint at its Torque Limit yields instead of latching its overload. Needs the goals
+        the servos hold (the last command sent, or the acquire reply's) and a fresh state
+        (its positions and loads); without them ``q`` goes out as planned."""
+        ep = self.ep
+        assert ep is not None
+        held = ep.sent_q if ep.sent_q is not None else (
+            ep.held[0] if ep.held is not None else None)
+        m = self.newest
+        if held is None or m is None or now - self.newest_rx > STALE_S or "load" not in m:
+            return q, None
+        out = self.governor.apply(q, held, np.asarray(m["joints"], dtype=float),
+                                  np.asarray(m["load"], dtype=float))
+        new = {int(j) for j in np.flatnonzero(out != q)} - ep.governed
+        if not new:
+            return out, None
+        ep.governed |= new
+        ids = [self.model.servos.ids[j] for j in sorted(new)]
+        return out, Log("warning", f"servos {ids} at their Torque Limit: the recovery's "
+                        "commands yield there")
 
     def carried_load(self, ep: Episode) -> np.ndarray:
         """(18,): the load the servos carry through their compliance on the support legs
@@ -717,7 +754,8 @@ class StabiliserPolicy:
                               trigger=analyse(self.model, state["violations"]),
                               first_rx=ep.first_rx, attempt=ep.attempt + 1, gait=ep.gait,
                               paused_t=now, acquired_t=now, owned=True, held=ep.held,
-                              last=ep.last, last_t=ep.last_t)
+                              last=ep.last, last_t=ep.last_t, sent_q=ep.sent_q,
+                              governed=ep.governed)
             self.phase = Phase.READY
             self.deadline = now + PLAN_WAIT_S
             return [Log("warning", f"not stable within {settle:.1f} s of the last command: "
