@@ -812,8 +812,8 @@ def test_a_leg_at_its_torque_limit_is_unloaded_like_a_slipping_one() -> None:
 
 
 def test_commands_yield_at_a_servos_torque_limit_instead_of_pushing_on() -> None:
-    """A joint whose state shows it at the AX's Torque Limit, pushing the way the stream
-    goes on asking, is held back towards where it stands (common.compliance.LoadGovernor):
+    """A joint whose servo state shows it at the AX's Torque Limit, pushing the way the
+    stream goes on asking, is held back towards where it stands (compliance.LoadGovernor):
     its error shrinks every command instead of holding the overload timer's condition;
     the other joints stream as planned, and the log says which servo yields, once."""
     rec = FakeRecoveries(n=60, step=0.3)  # every joint moving +0.3 rad over 1.2 s
@@ -828,9 +828,9 @@ def test_commands_yield_at_a_servos_torque_limit_instead_of_pushing_on() -> None
     load[femur] = 0.96
     logs: list[Any] = []
     for k in range(10):
-        m = state(joints=present, violations=("orientation.roll",), seq=8 + k, t=w.now)
-        m["load"] = list(load)
-        logs += w.take(w.p.on_state(m, w.now, w.now))
+        servo = {"t": w.now, "seq": 100 + k, "position": [float(v) for v in present],
+                 "load": list(load), "goal": [float(v) for v in w.commands[-1].position]}
+        logs += w.take(w.p.on_servo_state(servo, w.now, w.now))
         before = len(w.commands)
         logs += w.advance(0.02)
         sent = [c for c in w.commands[before:]]

@@ -78,6 +78,9 @@ class Shell:
     def on_state(self, m: dict) -> None:
         self.post("state", m, m["_rx"])
 
+    def on_servo_state(self, m: dict) -> None:
+        self.post("servo", m, m["_rx"])
+
     def on_alive(self, sample: zenoh.Sample) -> None:
         self.post("alive", service_of_alive_key(str(sample.key_expr)),
                   sample.kind != zenoh.SampleKind.DELETE)
@@ -104,6 +107,8 @@ class Shell:
         p = self.policy
         if kind == "state":
             return p.on_state(rest[0], rest[1], now)
+        if kind == "servo":
+            return p.on_servo_state(rest[0], rest[1], now)
         if kind == "alive":
             return p.on_alive(rest[0], rest[1], now)
         if kind == "reply":
@@ -204,6 +209,8 @@ def main(argv: list[str]) -> int:
     token = session.liveliness().declare_token(keys.alive(pol.NAME))
     decls = [session.declare_subscriber(keys.state, on_message(msg.STATE, shell.on_state,
                                                                rejections)),
+             session.declare_subscriber(keys.servo_state, on_message(
+                 msg.SERVO_STATE, shell.on_servo_state, rejections)),
              session.liveliness().declare_subscriber(keys.alive_all, shell.on_alive,
                                                      history=True)]
     worker = threading.Thread(target=shell.run, args=(stop,), name="stabiliser", daemon=True)

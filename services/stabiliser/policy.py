@@ -92,6 +92,7 @@ BODY_SETTLE_S = 0.6  # the same after a feet-fixed recovery: it ends where the r
 COOLDOWN_S = 0.5  # after handing back, states need this long to reflect the new stance
 FAIL_BACKOFF_S = 2.0  # after a failed hand-over, before acting on a state again
 STALE_S = 0.2  # only act on fresh states: older ones are a backlog
+SERVO_STALE_S = 0.1  # the load governor judges by servo states this fresh (≈ 10 polls)
 MAX_ATTEMPTS = 2
 MAX_REPLANS = 4  # a slip, a saturation or a lost leg during a recovery: plans from that state
 PLAN_WAIT_S = 2.0  # owning the servos, the samples must be there by then (p_s: ≤ 0.5 s)
@@ -293,6 +294,8 @@ class StabiliserPolicy:
         self.deadline = math.inf  # of the step awaited now
         self.newest: Fields | None = None
         self.newest_rx = -math.inf
+        self.servo: Fields | None = None  # the newest servo/state (the load governor's)
+        self.servo_rx = -math.inf
         self.counts = {"critical": 0, "observed": 0, "recovered": 0, "failed": 0}
 
     @staticmethod
@@ -317,6 +320,12 @@ class StabiliserPolicy:
                               now)
         if service == "gait":
             ep.gait = False  # nothing to hand back to
+        return []
+
+    def on_servo_state(self, m: Fields, rx: float, now: float) -> list[Action]:
+        """A decoded ``servo/state`` that arrived at ``rx``: its positions, loads and the
+        goals the driver wrote are what the load governor judges the next command by."""
+        self.servo, self.servo_rx = m, rx
         return []
 
     def on_state(self, m: Fields, rx: float, now: float) -> list[Action]:
@@ -645,16 +654,18 @@ class StabiliserPolicy:
     def _governed(self, q: np.ndarray, now: float) -> tuple[np.ndarray, Log | None]:
         """``q`` as the load governor lets it out (common.compliance.LoadGovernor): a
         joint at its Torque Limit yields instead of latching its overload. Needs the goals
-        the servos hold (the last command sent, or the acquire reply's) and a fresh state
-        (its positions and loads); without them ``q`` goes out as planned."""
+        the servos hold (the last command sent, or those the driver last wrote) and a fresh
+        servo state (its positions and loads); without them ``q`` goes out as planned."""
         ep = self.ep
         assert ep is not None
-        held = ep.sent_q if ep.sent_q is not None else (
-            ep.held[0] if ep.held is not None else None)
-        m = self.newest
-        if held is None or m is None or now - self.newest_rx > STALE_S or "load" not in m:
+        m = self.servo
+        if m is None or now - self.servo_rx > SERVO_STALE_S:
             return q, None
-        out = self.governor.apply(q, held, np.asarray(m["joints"], dtype=float),
+        held = ep.sent_q if ep.sent_q is not None else m.get("goal")
+        if held is None:
+            return q, None
+        out = self.governor.apply(q, np.asarray(held, dtype=float),
+                                  np.asarray(m["position"], dtype=float),
                                   np.asarray(m["load"], dtype=float))
         new = {int(j) for j in np.flatnonzero(out != q)} - ep.governed
         if not new:
