@@ -842,6 +842,11 @@ def test_commands_yield_at_a_servos_torque_limit_instead_of_pushing_on() -> None
         assert np.allclose(np.asarray(sent[-1].position)[others], w.p.ep.last[others])
     said = [a for a in logs if isinstance(a, pol.Log) and "Torque Limit" in a.text]
     assert len(said) == 1 and str(IDS[femur]) in said[0].text
+    # a servo state older than SERVO_STALE_S says nothing about now: the plan goes out
+    w.advance(pol.SERVO_STALE_S + 0.02)
+    before = len(w.commands)
+    w.advance(0.04)
+    assert np.allclose(w.commands[-1].position, w.p.ep.last) and len(w.commands) > before
     # lifting that leg (a command the other way) is never held back
     g = w.p.governor
     q = present.copy()
