@@ -52,7 +52,7 @@ What a critical state calls for
 * otherwise the feet-fixed recovery, re-stepping, or p_s (plans.py).
 
 Every command of a recovery goes out through the load governor
-(common.compliance.LoadGovernor): a joint the newest state shows at its Torque Limit,
+(common.compliance.LoadGovernor): a joint the newest servo/state shows at its Torque Limit,
 pushed further the way it pushes, yields towards where it stands instead of holding the
 overload alarm's condition until the AX shuts it down.
 
