@@ -853,3 +853,45 @@ def test_commands_yield_at_a_servos_torque_limit_instead_of_pushing_on() -> None
     q[femur] -= 0.3
     out = g.apply(q, np.asarray(w.commands[-1].position), present, np.asarray(load))
     assert out[femur] == pytest.approx(q[femur])
+
+
+def test_a_stream_ends_only_once_the_governor_lets_its_last_sample_out() -> None:
+    """A joint the governor holds back at the end of the plan gets the last sample again
+    each period (an outside push that ends lets it reach it) — for GOVERN_TAIL_S at most."""
+    rec = FakeRecoveries(n=5, step=0.2)
+    w = World(recoveries=rec)
+    hand_over(w, violations=("orientation.roll",))
+    femur = 4
+    present = np.asarray(w.commands[-1].position).copy()
+    present[femur] -= 0.1
+    load = [0.0] * 18
+    load[femur] = 0.96
+
+    def servo(ld: list[float]) -> None:
+        w.take(w.p.on_servo_state({"t": w.now, "seq": 1, "position": [float(v) for v in
+                                   present], "load": ld, "goal": list(w.commands[-1].position)},
+                                  w.now, w.now))
+
+    for _ in range(8):  # the plan's five samples are due within 0.1 s: held back throughout
+        servo(load)
+        w.advance(0.02)
+    assert w.p.phase is pol.Phase.STREAMING  # not done: the last sample is not out yet
+    for _ in range(40):  # the push is over: the load falls, the ceiling grows back
+        servo([0.0] * 18)
+        w.advance(0.02)
+        if w.p.phase is not pol.Phase.STREAMING:
+            break
+    assert w.p.phase is not pol.Phase.STREAMING
+    assert w.commands[-1].position[femur] == pytest.approx(w.p.ep.last[femur])
+    # held for good: the stream still ends, GOVERN_TAIL_S after its last sample was due
+    w2 = World(recoveries=FakeRecoveries(n=5, step=0.2))
+    hand_over(w2, violations=("orientation.roll",))
+    w = w2
+    present = np.asarray(w.commands[-1].position).copy()
+    present[femur] -= 0.1
+    t_end = w.now + 5 / pol.COMMAND_RATE
+    while w.p.phase is pol.Phase.STREAMING and w.now < t_end + 2.0:
+        servo(load)
+        w.advance(0.02)
+    assert w.p.phase is not pol.Phase.STREAMING
+    assert w.now <= t_end + pol.GOVERN_TAIL_S + 0.1

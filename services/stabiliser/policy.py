@@ -93,6 +93,7 @@ COOLDOWN_S = 0.5  # after handing back, states need this long to reflect the new
 FAIL_BACKOFF_S = 2.0  # after a failed hand-over, before acting on a state again
 STALE_S = 0.2  # only act on fresh states: older ones are a backlog
 SERVO_STALE_S = 0.1  # the load governor judges by servo states this fresh (≈ 10 polls)
+GOVERN_TAIL_S = 0.5  # a stream's last sample repeated this long while the governor holds it
 MAX_ATTEMPTS = 2
 MAX_REPLANS = 4  # a slip, a saturation or a lost leg during a recovery: plans from that state
 PLAN_WAIT_S = 2.0  # owning the servos, the samples must be there by then (p_s: ≤ 0.5 s)
@@ -643,7 +644,13 @@ class StabiliserPolicy:
             ep.last = qa
             ep.sent_q = np.asarray(q)
             ep.last_t = ep.t0 + tick / self.rate
-            caught_up = ep.sent >= n and bool(np.allclose(qa, target, atol=1e-12))
+            # Done once the plan's last sample went out as planned; a joint the governor
+            # still holds back gets the last sample again each period, for at most
+            # GOVERN_TAIL_S (a push that has ended lets it catch up; one at its limit for
+            # good does not hold the recovery forever).
+            caught_up = (ep.sent >= n and bool(np.allclose(qa, target, atol=1e-12))
+                         and (bool(np.allclose(qg, qa, atol=1e-9))
+                              or now - (ep.t0 + (n - 1) / self.rate) > GOVERN_TAIL_S))
             if not ep.first_sent:
                 ep.first_sent = True
                 out.append(self._executing(now))
