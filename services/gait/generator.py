@@ -576,14 +576,20 @@ class GaitGenerator:
         r_old = rpy_to_matrix((float(self.tilt[0]), float(self.tilt[1]), 0.0))
         r_new = rpy_to_matrix((float(new[0]), float(new[1]), 0.0))
         turn = r_new.T @ r_old  # U_old coordinates → U_new
+        if self._turn_stance(turn.T):
+            self.tilt = new
+
+    def _turn_stance(self, turn: np.ndarray) -> bool:
+        """Turn the stance tips about the body's centre (row vectors: ``tips @ turn``),
+        the feet still in W; not (False) when a stance foot would leave the legs' reach."""
         stance = self.stance
         trial = self.tips.copy()
-        trial[stance] = trial[stance] @ turn.T
+        trial[stance] = trial[stance] @ turn
         ok = np.asarray(ik_body(self.model, posed_tips(trial, self.pose), safe=True)[1])
         if not np.all(ok[stance]):
-            return
+            return False
         self.tips = trial
-        self.tilt = new
+        return True
 
     def _level_body(self, dt: float) -> None:
         """Attitude feedback (GaitParams.attitude_feedback): turn the stance feet about the
@@ -595,14 +601,8 @@ class GaitGenerator:
             return
         want = self.tilt + np.array([self.pose.roll, self.pose.pitch])
         turn = levelling_turn(np.array(self.attitude[:2]) - want, dt)
-        if turn is None:
-            return
-        stance = self.stance
-        trial = self.tips.copy()
-        trial[stance] = trial[stance] @ turn
-        ok = np.asarray(ik_body(self.model, posed_tips(trial, self.pose), safe=True)[1])
-        if np.all(ok[stance]):
-            self.tips = trial
+        if turn is not None:
+            self._turn_stance(turn)
 
     def _touchdown(self, i: int, v: np.ndarray) -> np.ndarray:
         d = stance_displacement(self.nominal[i : i + 1], v, self.t_stance)[0]
