@@ -735,3 +735,30 @@ def test_write_log_counts_what_it_lost(backend: FakeBackend, tmp_path: Path) -> 
     assert bus.lost_since(times[7]) == 0
     held = [e[0] for e in bus.write_log]
     assert held[0] == times[4] and held[-1] == times[7]
+
+
+def test_one_sync_write_is_logged_at_one_time_however_slow_the_host(
+    backend: FakeBackend,
+) -> None:
+    """A SYNC_WRITE is one bus transaction: its 18 goal writes share the packet's time in
+    the write log even when the emulator is descheduled between servos (a busy 2-core
+    machine), so a reader can tell one command or hold from the next."""
+
+    class SlowBackend(FakeBackend):
+        def servo_set_goal(self, joint: int, angle: float) -> None:
+            time.sleep(0.002)
+            super().servo_set_goal(joint, angle)
+
+    bus = EmulatedServoBus(MODEL, SlowBackend(), None)
+    goal = A["Goal Position"].address
+    data = {ident: (512 + j).to_bytes(2, "little") + (100).to_bytes(2, "little")
+            for j, ident in enumerate(IDS)}
+    packets = dxl.PacketParser().feed(dxl.sync_write(goal, 4, data))
+    assert len(packets) == 1
+    t0 = time.monotonic()
+    bus._handle(packets[0], t0)
+    assert time.monotonic() - t0 >= 18 * 0.002  # it did take that long
+    stamps = {e[0] for e in bus.write_log if e[2] == goal}
+    assert stamps == {t0}, sorted(stamps)
+    assert len([e for e in bus.write_log if e[2] == goal]) == 18
+    assert bus.packet_time is None  # nothing outside a packet borrows its time

@@ -524,7 +524,11 @@ class EmulatedServo:
         return bits
 
     def _side_effects(self, touched: Iterable[ax18a.Register], old: bytes, via: str) -> None:
-        now = time.monotonic()
+        # The write log stamps every write of one packet with the packet's time: a
+        # SYNC_WRITE is one bus transaction, however the host schedules this loop.
+        now = self.bus.packet_time
+        if now is None:
+            now = time.monotonic()
         torque_changed = False
         law_changed = False
         for reg in touched:
@@ -630,6 +634,7 @@ class EmulatedServoBus:
         self._dropped: deque[tuple[float, int]] = deque(maxlen=WRITE_LOG_DROP_MARKS)
         self.write_log_dropped = 0
         self._forgotten_drops = 0  # drops counted by marks the bounded deque let go
+        self.packet_time: float | None = None  # when the packet being carried out arrived
         self._lock = threading.RLock()  # guards servo state against set_faults/renumber
         self.servos = [
             EmulatedServo(self, joint, ident, self.rng)
@@ -860,6 +865,13 @@ class EmulatedServoBus:
         return live
 
     def _handle(self, pkt: Packet, now: float) -> None:
+        self.packet_time = now
+        try:
+            self._carry_out(pkt, now)
+        finally:
+            self.packet_time = None
+
+    def _carry_out(self, pkt: Packet, now: float) -> None:
         self.stats.packets += 1
         n_bytes = len(pkt.params) + OVERHEAD
         if pkt.ident == BROADCAST_ID:
