@@ -35,6 +35,9 @@ GRANTED = {"owner": "gait", "granted": True, "reason": "granted to 'gait'"}
 RELEASED = {"owner": "", "granted": True, "reason": "released by 'gait'"}
 
 
+HAND_BACK = {"op": "set_nominal", "owner": "stabiliser"}  # as the stabiliser's shell sends it
+
+
 def make(model: RobotModel = MODEL) -> GaitEngine:
     e = GaitEngine(model, GaitGenerator(model), RATE)
     e.plan_stand_up(None)
@@ -154,9 +157,9 @@ def test_hand_over_pause_set_nominal_resume() -> None:
     with pytest.raises(msg.MessageError, match="paused by stabiliser"):
         e.on_goal({"x": 0.0, "y": 0.0}, t)
     q = [float(v) for v in nominal_joints(MODEL)]
-    e.on_control({"op": "set_nominal", "joints": q, "nominal": q, "level": True}, t)
+    e.on_control({**HAND_BACK, "joints": q, "nominal": q, "level": True}, t)
     with pytest.raises(msg.MessageError, match="not below the body"):
-        e.on_control({"op": "set_nominal", "joints": [0.0] * 18}, t)
+        e.on_control({**HAND_BACK, "joints": [0.0] * 18}, t)
     e.on_control({"op": "resume"}, t)
     assert e.generator.mode == "walking" and e.owner is None
 
@@ -167,13 +170,13 @@ def test_hand_back_with_a_tilt_starts_the_gaits_tilt_there_and_refuses_too_much(
     e.on_control({"op": "pause", "owner": "stabiliser"}, t)
     q = [float(v) for v in nominal_joints(MODEL)]
     tilt = MODEL.terrain.least_tilt(math.radians(20.0), 0.0)
-    e.on_control({"op": "set_nominal", "joints": q, "nominal": q, "tilt": list(tilt)}, t)
+    e.on_control({**HAND_BACK, "joints": q, "nominal": q, "tilt": list(tilt)}, t)
     assert e.generator.tilt.tolist() == pytest.approx(list(tilt))
     max_pitch, _ = MODEL.terrain.max_tilt
     with pytest.raises(msg.MessageError, match="beyond the model's largest deliberate tilt"):
-        e.on_control({"op": "set_nominal", "joints": q, "tilt": [0.0, -max_pitch - 0.01]}, t)
+        e.on_control({**HAND_BACK, "joints": q, "tilt": [0.0, -max_pitch - 0.01]}, t)
     assert e.generator.tilt.tolist() == pytest.approx(list(tilt))  # the refused one: nothing
-    e.on_control({"op": "set_nominal", "joints": q, "nominal": q}, t)
+    e.on_control({**HAND_BACK, "joints": q, "nominal": q}, t)
     assert e.generator.tilt.tolist() == [0.0, 0.0]  # without: the stance stands level
 
 
@@ -182,7 +185,7 @@ def test_hand_back_with_swing_first_lifts_that_leg_first() -> None:
     t = walking(e)
     e.on_control({"op": "pause", "owner": "stabiliser"}, t)
     q = [float(v) for v in nominal_joints(MODEL)]
-    e.on_control({"op": "set_nominal", "joints": q, "nominal": q, "swing_first": [3]}, t)
+    e.on_control({**HAND_BACK, "joints": q, "nominal": q, "swing_first": [3]}, t)
     e.on_control({"op": "resume"}, t)
     run(e, t, DT)
     assert not e.generator.legs[3].stance
@@ -202,7 +205,7 @@ def test_after_a_hand_back_the_gait_keeps_the_load_the_servos_carry_until_lift_o
     sagging = q - np.tile([0.0, 0.03, -0.03], 6)
     e.on_servo_state([float(v) for v in sagging], None, t, t,
                      goal=[float(v) for v in q + load])
-    e.on_control({"op": "set_nominal", "joints": [float(v) for v in q],
+    e.on_control({**HAND_BACK, "joints": [float(v) for v in q],
                   "nominal": [float(v) for v in q]}, t)
     e.on_control({"op": "resume"}, t)
     _, outs = run(e, t, DT)
@@ -586,3 +589,26 @@ def test_a_new_grant_streams_from_the_goals_in_the_driver_s_reply() -> None:
     step = STEP_FRACTION * envelope.of_model(MODEL).v_max * DT
     assert len(seq) > 5
     assert np.max(np.abs(np.diff(seq, axis=0))) <= step + 1e-12
+
+
+def test_set_nominal_is_taken_only_from_whoever_paused_the_gait() -> None:
+    """A stance handed back moves every foot: only the commander that paused the gait
+    may do it; a safety stop is nobody's hand-over."""
+    e = make()
+    t = walking(e)
+    q = [float(v) for v in nominal_joints(MODEL)]
+    e.on_control({"op": "pause", "owner": "stabiliser"}, t)
+    before = e.generator.nominal.copy()
+    with pytest.raises(msg.MessageError, match="paused by stabiliser, not by fuzz"):
+        e.on_control({"op": "set_nominal", "joints": q, "owner": "fuzz"}, t)
+    with pytest.raises(msg.MessageError, match="paused by stabiliser, not by unknown"):
+        e.on_control({"op": "set_nominal", "joints": q}, t)
+    np.testing.assert_array_equal(e.generator.nominal, before)
+    e.on_control({"op": "set_nominal", "joints": q, "owner": "stabiliser"}, t)
+    e.on_control({"op": "resume", "owner": "stabiliser"}, t)
+    assert e.generator.mode == "walking"
+    # the gait stops itself (a servo alarm, no stabiliser): nobody may hand a stance over
+    e.on_state(state("critical", ("servo.5.overload",)), t)
+    assert e.generator.mode == "paused" and e.owner is None and e.safety
+    with pytest.raises(msg.MessageError, match="nobody paused the gait for a hand-over"):
+        e.on_control({"op": "set_nominal", "joints": q, "owner": "stabiliser"}, t)

@@ -254,6 +254,16 @@ class GaitEngine:
                 raise msg.MessageError("joints: missing field (set_nominal needs joints[18])")
             if g.mode != "paused":
                 raise msg.MessageError("set_nominal: pause the gait first")
+            # Only the one who paused it hands a stance back: a safety stop is nobody's
+            # hand-over, and a second commander must not move the stance under the first.
+            who = m.get("owner") or "unknown"
+            if self.owner is None:
+                raise msg.MessageError(
+                    "set_nominal: nobody paused the gait for a hand-over"
+                    + (f" (it stopped itself: {self.safety})" if self.safety else ""))
+            if who != self.owner:
+                raise msg.MessageError(
+                    f"set_nominal: the gait is paused by {self.owner}, not by {who}")
             nominal = m.get("nominal")
             tilt = m.get("tilt")
             if tilt is not None:
