@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import select
 import threading
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -391,3 +392,31 @@ def test_torque_on_rearms_servos_after_an_alarm(
     assert fake.tables[a][34:36] == fake.tables[a][14:16]  # Torque Limit = Max Torque
     assert bank.alarms[2] == 0 and bank.alarms[11] == dxl.StatusError.OVERLOAD
     assert [i for i, x in enumerate(bank.poll().limp) if x] == []
+
+
+def test_poll_is_stamped_when_its_positions_were_read(
+    model, fake: FakeServoBus, bus: DynamixelBus, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A poll's time is the mean arrival of its replies, not when the poll returned: a
+    host that deschedules the driver after the last reply must not shift the stamp (leg
+    odometry pairs the motion read across two polls with their stamps' difference)."""
+    bank = AX18Bank(bus, model)
+    bank.start()
+    arrivals: list[float] = []
+    real = time.monotonic
+    original = bus.read_each
+
+    def read_each(*args, **kwargs):
+        for status in original(*args, **kwargs):
+            arrivals.append(real())
+            yield status
+        time.sleep(0.05)  # descheduled after the last reply
+
+    monkeypatch.setattr(bus, "read_each", read_each)
+    t0 = real()
+    r = bank.poll()
+    t1 = real()
+    assert t1 - t0 >= 0.05
+    assert len(arrivals) == 18
+    assert arrivals[0] - 0.001 <= r.t <= arrivals[-1] + 0.001
+    assert r.t == pytest.approx(sum(arrivals) / 18, abs=0.002)

@@ -394,6 +394,10 @@ class JointReadings:
     error: list[int]  # AX status error bits
     valid: list[bool]  # False where the servo did not answer this poll
     limp: list[bool]  # not holding: torque off, or Torque Limit 0 after an alarm shutdown
+    # When the positions were read (monotonic s): the mean arrival of the replies. A host
+    # that descheduled the driver mid-poll stamps the end of the poll late, and leg
+    # odometry pairs the motion read across two polls with their stamps' difference.
+    t: float = math.nan
 
     def as_message_fields(self) -> dict[str, Any]:
         return {
@@ -527,12 +531,14 @@ class AX18Bank:
                  if self._failures[i] < SILENT_AFTER_FAILURES or now >= self._next_probe[i]]
         replies = self.bus.read_each([self.ids[i] for i in asked], ax18a.POLL_BLOCK_ADDRESS,
                                      ax18a.POLL_BLOCK_SIZE, after_first_request)
+        arrivals: list[float] = []
         for i, status in zip(asked, replies, strict=True):
             if status is None:
                 self._failures[i] += 1
                 if self._failures[i] >= SILENT_AFTER_FAILURES:
                     self._next_probe[i] = now + SILENT_PROBE_INTERVAL
                 continue
+            arrivals.append(time.monotonic())
             self._failures[i] = 0
             self._ever_read[i] = True
             torque_limit, r = ax18a.decode_poll_block(status.params)
@@ -557,6 +563,7 @@ class AX18Bank:
             error=list(error),
             valid=valid,
             limp=list(last.limp),
+            t=sum(arrivals) / len(arrivals) if arrivals else time.monotonic(),
         )
 
     def limp(self) -> list[bool]:

@@ -270,7 +270,9 @@ class Driver:
             now = time.monotonic()
             with self.lock:
                 self.policy.on_poll(readings.position, readings.valid, now)
-            self._unpublished = _StateOut(self, readings, seq, now, list(self.bank.goal_ticks))
+            # stamped when its positions were read, not when the poll ended
+            self._unpublished = _StateOut(self, readings, seq, readings.t,
+                                          list(self.bank.goal_ticks))
             seq += 1
             try:
                 if self._service_requests():
@@ -323,8 +325,9 @@ class Driver:
             (log.info if note.startswith("sensing is") else log.warning)("%s", note)
         if reason is not None:
             held = self.bank.hold() if hold else []
+            goals = self.bank.goal_positions()
             with self.lock:
-                self.policy.held(bool(held))
+                self.policy.held(bool(held), goals)
             if hold:
                 log.warning("holding position (%s): %d servos set to their present position",
                             reason, len(held))
@@ -339,8 +342,9 @@ class Driver:
             result = self.bank.torque(enable)
         except BusError as exc:
             raise MessageError(f"servo/torque: {exc}") from None
+        goals = self.bank.goal_positions()
         with self.lock:
-            self.policy.held(False)  # goals were rewritten: the next stream starts afresh
+            self.policy.held(False, goals)  # goals were rewritten: a new stream starts there
         state = "on" if enable else "off"
         if result.unconfirmed or result.alarmed:
             log.warning("torque %s: not confirmed by servo ids %s; still in alarm: %s", state,
