@@ -273,8 +273,8 @@ def test_a_hold_starts_the_next_stream_from_the_present_position() -> None:
 def test_a_hand_over_continues_from_the_goals_the_servos_hold() -> None:
     """The servos lag their goals (a sagging femur, a fast swing): the new owner's first
     goal is compared with the goals written last, not with where the legs are, so a
-    hand-over does not refuse every goal of the new owner; after a hold it is the
-    present position again."""
+    hand-over does not refuse every goal of the new owner; after a hold, the goals the
+    hold wrote (the present positions then)."""
     w = World()
     w.alive("gait", "stabiliser")
     w.owner("acquire", "stabiliser")
@@ -296,9 +296,36 @@ def test_a_hand_over_continues_from_the_goals_the_servos_hold() -> None:
     w.p.take_pending(w.now)
     w.p.request_hold("test")
     w.p.tick(w.now)
-    w.p.held(True)  # goals := present (Q0)
+    w.p.held(True, Q0)  # goals := present (Q0)
     assert _reason(w.cmd([v + 0.6 for v in Q0], t=5.04)) == "slew"
     assert _reason(w.cmd([v + 0.1 for v in Q0], t=5.06)) == "accepted"
+
+
+def test_after_a_hold_the_next_stream_is_measured_from_the_goals_it_wrote() -> None:
+    """A leg that sags after the hold (the present position moves) does not move the
+    reference: the first goal of the next stream is at most one step from the hold's
+    goals, which is where the servo was told to be (and what the bus saw last)."""
+    w = World()
+    w.alive("gait")
+    w.owner("acquire", "gait")
+    assert _reason(w.cmd(Q0, t=1.0)) == "accepted"
+    w.p.take_pending(w.now)
+    w.p.request_hold("test")
+    w.p.tick(w.now)
+    w.p.held(True, Q0)
+    sag = list(Q0)
+    sag[1] -= 0.1
+    w.poll(sag)  # a femur sank 0.1 rad under the load since the hold
+    w.owner("acquire", "gait")
+    step = envelope.slew_budget(ENV, None)
+    # one step beyond the sagged present position is 0.1 more than one step from the
+    # hold's goals: refused; one step from the goals is fine though 0.1 more from present
+    beyond = list(sag)
+    beyond[1] -= step - 0.01
+    assert _reason(w.cmd(beyond, t=2.0)) == "slew"
+    within = list(Q0)
+    within[1] += step - 0.01
+    assert _reason(w.cmd(within, t=2.0)) == "accepted"
 
 
 @given(st.lists(st.sampled_from(["good", "jump", "replay", "other", "coxa"]), max_size=30))
@@ -474,3 +501,19 @@ def test_a_goal_beyond_the_servo_is_refused_and_restarts_the_stream() -> None:
     d = p.on_command({"position": Q0, "t": 1.0, "seq": 1, "source": "gait"}, 1.0)
     assert isinstance(d, Refused) and d.reason == "range" and "outside" in d.text
     assert p.stream_start
+
+
+def test_a_command_stamped_before_its_sources_previous_one_is_refused() -> None:
+    """Out of order (delayed past a newer one) is a replay, also across a hold, where the
+    slew rule has no previous goal of the new stream to measure the stamp against."""
+    w = World()
+    w.alive("gait")
+    w.owner("acquire", "gait")
+    assert _reason(w.cmd(Q0, t=3.0)) == "accepted"
+    w.p.take_pending(w.now)
+    w.p.request_hold("test")
+    w.p.tick(w.now)
+    w.p.held(True, Q0)
+    late = [v + 0.05 for v in Q0]
+    assert _reason(w.cmd(late, t=2.9)) == "replay"
+    assert _reason(w.cmd(late, t=3.02)) == "accepted"

@@ -42,8 +42,11 @@ reason in ``driver/status`` ``reasons``; ``rejected`` counts the first three gro
 1. the schema (``schema``: common/messages.py SERVO_CMD: ``v``, ``position``, ``t``,
    ``seq``, ``source`` required);
 2. ``source`` is the owner (``not_owner``);
-3. ``seq`` above the last one seen from that source (``replay``); a source's seq is
-   forgotten when its liveliness token goes, so a restarted service is accepted again;
+3. ``seq`` above the last one seen from that source, and ``t`` not before that one's
+   (``replay``: a copy, or a command delayed past a newer one — after a hold the next
+   goal starts a new stream whose first step has no previous goal to be measured
+   against, so its stamp is checked here); a source's seq and t are forgotten when its
+   liveliness token goes, so a restarted service is accepted again;
 4. nothing is lost: the port is open (``port_lost``), no lost gait / stabiliser /
    monitor is awaited (``waiting``), sensing is live (``sensing``: as of the last bus
    cycle, every servo answered within 0.1 s of the newest poll and, with an IMU, an IMU
@@ -146,6 +149,7 @@ class DriverPolicy:
         self.lost: dict[str, float] = {}  # needed services lost and not back: since when
         self.commanders: set[str] = set(COMMANDERS | SUPERVISORS)
         self.last_seq: dict[str, int] = {}
+        self.last_t: dict[str, float] = {}  # the stamp of that command
         self.slew = SlewTracker(env)
         self.stream_start = True  # the next goal is compared with the servos' goals
         self.present: list[float] | None = None
@@ -179,6 +183,7 @@ class DriverPolicy:
         was_alive = service in self.alive
         self.alive.discard(service)
         self.last_seq.pop(service, None)  # a restarted service counts from 1 again
+        self.last_t.pop(service, None)
         note = ""
         if service == self.owner:
             self.owner = ""
@@ -280,7 +285,12 @@ class DriverPolicy:
         last = self.last_seq.get(source)
         if last is not None and seq <= last:
             return Refused("replay", f"seq {seq} from {source!r} is not above {last}")
-        self._remember_seq(source, seq)
+        t, last_t = m["t"], self.last_t.get(source)
+        if last_t is not None and t < last_t:
+            self._remember_seq(source, seq, last_t)
+            return Refused("replay", f"t {t:.3f} from {source!r} is {last_t - t:.3f} s before "
+                           "its previous command's: out of order")
+        self._remember_seq(source, seq, t)
         if self.port_lost:
             return Refused("port_lost", "the servo port is lost")
         if self.lost:
@@ -316,10 +326,13 @@ class DriverPolicy:
             return Refused("range", f"position: {exc}")
         return Accepted(tuple(position), data, now, source)
 
-    def _remember_seq(self, source: str, seq: int) -> None:
+    def _remember_seq(self, source: str, seq: int, t: float) -> None:
         if source not in self.last_seq and len(self.last_seq) >= MAX_SOURCES:
-            self.last_seq.pop(next(iter(self.last_seq)))
+            oldest = next(iter(self.last_seq))
+            self.last_seq.pop(oldest)
+            self.last_t.pop(oldest, None)
         self.last_seq[source] = seq
+        self.last_t[source] = t
 
     def count_schema_rejection(self) -> None:
         self.counters.count(Refused("schema", "not a servo/cmd"))
@@ -392,11 +405,16 @@ class DriverPolicy:
             self.pending = None
         return reason, note
 
-    def held(self, written: bool) -> None:
-        """The shell carried out a hold (``written``: goals went to the bus)."""
+    def held(self, written: bool, goals: Sequence[float] | None = None) -> None:
+        """The shell carried out a hold (``written``: goals went to the bus) or rewrote the
+        goals (a re-arm); ``goals``: what every servo was told (rad), None if unknown.
+
+        The next stream is measured from those goals, as after any other write: from the
+        newest present position instead, a leg that sagged since the hold would let the
+        first goal land farther from the hold's goal than one step allows."""
         if written:
             self.counters.holds += 1
-        self.commanded = None  # their goals are their present positions now
+        self.commanded = list(goals) if goals is not None else None
         self.moved = False
         self.force_hold = False
         self.stream_start = True
