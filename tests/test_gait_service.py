@@ -92,20 +92,23 @@ def test_pause_resume_and_bad_requests(router: str, zsession) -> None:
         assert count_between(t1, time.monotonic()) == 0, "the paused gait still commands"
 
         # set_nominal: validated; a bad one is refused with a reason.
-        ok, err = control(zsession, op="set_nominal", joints=[0.0] * 18)
+        ok, err = control(zsession, op="set_nominal", owner="test", joints=[0.0] * 18)
         assert not ok and "not below the body" in err
-        ok, err = control(zsession, op="set_nominal", joints=[0.0] * 17)
+        ok, err = control(zsession, op="set_nominal", owner="test", joints=[0.0] * 17)
         assert not ok and "joints: expected 18" in err
-        ok, err = control(zsession, op="set_nominal", joints=[math.nan] * 18)
+        ok, err = control(zsession, op="set_nominal", owner="test", joints=[math.nan] * 18)
         assert not ok and "joints" in err
         q = nominal_joints(load_model("phantomx"))
-        ok, err = control(zsession, op="set_nominal", joints=[float(v) for v in q],
+        ok, err = control(zsession, op="set_nominal", owner="test", joints=[float(v) for v in q],
                           nominal=[0.0] * 18)
         assert not ok and "not below the body" in err  # the nominal is validated too
-        ok, err = control(zsession, op="set_nominal", joints=[float(v) for v in q],
+        ok, err = control(zsession, op="set_nominal", owner="test", joints=[float(v) for v in q],
                           level="yes")
         assert not ok and "level" in err
-        ok, reply = control(zsession, op="set_nominal", joints=[float(v) for v in q],
+        ok, err = control(zsession, op="set_nominal", owner="other",
+                          joints=[float(v) for v in q])
+        assert not ok and "paused by test, not by other" in err  # only the one who paused
+        ok, reply = control(zsession, op="set_nominal", owner="test", joints=[float(v) for v in q],
                             nominal=[float(v) for v in q], level=True)
         assert ok, reply
 
