@@ -301,18 +301,24 @@ def test_a_hand_over_continues_from_the_goals_the_servos_hold() -> None:
     assert _reason(w.cmd([v + 0.1 for v in Q0], t=5.06)) == "accepted"
 
 
-def test_after_a_hold_the_next_stream_is_measured_from_the_goals_it_wrote() -> None:
-    """A leg that sags after the hold (the present position moves) does not move the
-    reference: the first goal of the next stream is at most one step from the hold's
-    goals, which is where the servo was told to be (and what the bus saw last)."""
+def gait_held_at_q0(t: float) -> World:
+    """The gait owns the servos, its goal Q0 (stamped ``t``) was written, then a hold."""
     w = World()
     w.alive("gait")
     w.owner("acquire", "gait")
-    assert _reason(w.cmd(Q0, t=1.0)) == "accepted"
+    assert _reason(w.cmd(Q0, t=t)) == "accepted"
     w.p.take_pending(w.now)
     w.p.request_hold("test")
     w.p.tick(w.now)
     w.p.held(True, Q0)
+    return w
+
+
+def test_after_a_hold_the_next_stream_is_measured_from_the_goals_it_wrote() -> None:
+    """A leg that sags after the hold (the present position moves) does not move the
+    reference: the first goal of the next stream is at most one step from the hold's
+    goals, which is where the servo was told to be (and what the bus saw last)."""
+    w = gait_held_at_q0(t=1.0)
     sag = list(Q0)
     sag[1] -= 0.1
     w.poll(sag)  # a femur sank 0.1 rad under the load since the hold
@@ -506,14 +512,7 @@ def test_a_goal_beyond_the_servo_is_refused_and_restarts_the_stream() -> None:
 def test_a_command_stamped_before_its_sources_previous_one_is_refused() -> None:
     """Out of order (delayed past a newer one) is a replay, also across a hold, where the
     slew rule has no previous goal of the new stream to measure the stamp against."""
-    w = World()
-    w.alive("gait")
-    w.owner("acquire", "gait")
-    assert _reason(w.cmd(Q0, t=3.0)) == "accepted"
-    w.p.take_pending(w.now)
-    w.p.request_hold("test")
-    w.p.tick(w.now)
-    w.p.held(True, Q0)
+    w = gait_held_at_q0(t=3.0)
     late = [v + 0.05 for v in Q0]
     assert _reason(w.cmd(late, t=2.9)) == "replay"
     assert _reason(w.cmd(late, t=3.02)) == "accepted"
