@@ -369,7 +369,8 @@ class GaitEngine:
         g = self.generator
         tips = tips_in_body(self.model, np.asarray(position, dtype=float))
         walking = g.mode == "walking" and not self.stand_up
-        self.odometry.on_measured_tips(tips, now, t_servo, g.velocity, walking)
+        self.odometry.on_measured_tips(tips, now, t_servo, g.velocity, walking,
+                                       self.goal_held)
         watched = g.watching() if walking else np.zeros(6, dtype=bool)
         if goal is None or not np.any(watched):
             self.touchdown.update(t_servo, tips, tips, np.zeros(6, dtype=bool))
@@ -479,15 +480,15 @@ class GaitEngine:
             # carried load after a hand-back; the sag when it rejoins from the legs).
             here = self.measured if self.stand_up else g.commanded_joints
             self.carried.start_from(self.goal_held, here, g.stance)
+        stance = np.ones(6, dtype=bool)
         if self.stand_up:
-            joints = self.carried.command(self.stand_up.pop(0), np.ones(6, dtype=bool),
-                                      self.period)
+            joints = self.carried.command(self.stand_up.pop(0), stance, self.period)
             # from wherever the robot stood: the whole envelope
             v = envelope.check_pose(self.envelope, [float(q) for q in joints])
         else:
             before = g.odometry.copy()
             out = g.tick(self.period)
-            self.odometry.on_commanded(out.stance, now)
+            stance = out.stance
             g.odometry = self.odometry.corrected(before, g.odometry, now, g.mode == "walking")
             joints = self.carried.command(out.joints, out.stance, self.period)
             # inside the tip boxes the legs cannot meet (the fuzz tests check it): the
@@ -503,6 +504,7 @@ class GaitEngine:
         joints = limit_step(previous, np.asarray(joints, dtype=float),
                             STEP_FRACTION * self.envelope.v_max * self.period)
         self.sent = joints
+        self.odometry.on_sent(joints, stance)
         return joints
 
     def _held_goals(self) -> np.ndarray | None:
