@@ -165,6 +165,29 @@ def test_silent_servo_times_out_after_bounded_retries(
     assert bus.try_ping(2)  # the bus is still usable
 
 
+def test_a_reply_buffered_past_the_deadline_is_read(
+    bus: DynamixelBus, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Descheduled between two reads of one reply, the driver wakes after its deadline
+    with the rest of the reply waiting: it is a reply, not a timeout."""
+    original = bus._read_available
+    rest: list[bytes] = []
+
+    def read_available(wait: float) -> bytes:
+        if rest:
+            return rest.pop()
+        data = original(wait)
+        if len(data) > 4:
+            rest.append(data[4:])
+            time.sleep(3 * TIMEOUT)  # descheduled with the rest in the buffer
+            return data[:4]
+        return data
+
+    monkeypatch.setattr(bus, "_read_available", read_available)
+    assert bus.read_register(2, "Model Number") == 18
+    assert bus.counters.timeouts == 0 and bus.counters.retries == 0
+
+
 def test_dropped_reply_is_retried(bus: DynamixelBus, fake: FakeServoBus) -> None:
     fake.drop_next = 1
     assert bus.read_register(6, "Present Voltage") == 120

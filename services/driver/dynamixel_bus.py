@@ -179,10 +179,13 @@ class DynamixelBus:
         checksum_errors = parser.checksum_errors
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            # Past the deadline, what has arrived is still read (without waiting): a
+            # driver the host descheduled mid-reply finds the rest of it buffered.
+            expired = remaining <= 0
+            data = self._read_available(max(remaining, 0.0))
+            if expired and not data:
                 self.counters.timeouts += 1
                 return None
-            data = self._read_available(remaining)
             if data and not parser.pending:
                 status = _whole_status(data, ident, n_params)
                 if status is not None:
