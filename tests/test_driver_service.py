@@ -260,7 +260,11 @@ def test_state_commands_rejections_and_watchdog(
         st = status.wait(lambda m: m["rejected"] + m["refused"] >= 9, "9 commands refused")
         assert st["reasons"] == {"schema": 4, "range": 1, "collision": 1, "slew": 1, "speed": 1,
                                  "replay": 1}, st["reasons"]
-        assert st["accepted"] >= 1 and st["silent_ids"] == [] and st["owner"] == "gait"
+        assert st["accepted"] >= 1 and st["owner"] == "gait"
+        # Every servo still answers. (One status may list a servo whose last poll timed
+        # out: the emulated bus runs in this busy test process, and a 20 ms stall of it
+        # is a poll's timeout and retry. Persistent silence would fail the wait.)
+        status.wait(lambda m: m["silent_ids"] == [], "a poll that every servo answered")
         written = {value for _ident, value in _goal_writes(ax_bus)}
         assert written & _ticks(good) and not written & (_ticks(bad) - _ticks(good))
         assert _at(servos, good)
