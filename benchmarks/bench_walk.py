@@ -36,7 +36,8 @@ again. Reported:
 ``--code LABEL=DIR`` (repeatable) also walks the system of another checkout (``git
 archive COMMIT | tar -x -C DIR``), in turn with this one (``new``) within every repeat,
 so both see the same machine (a checkout whose gait has no ``--timing-log`` gets the
-subscriber's figures only).
+subscriber's figures only). ``--busy N`` runs N busy-loop processes beside every walk:
+a host as loaded as CI's, where the servo polls come late and the gait's ticks jitter.
 
 Prints Markdown tables of medians over the repeats. The machine's other load shows
 up in the numbers: compare within one run.
@@ -45,13 +46,16 @@ up in the numbers: compare within one run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -349,6 +353,18 @@ def med(values: list[float]) -> float:
     return statistics.median(v) if v else math.nan
 
 
+@contextlib.contextmanager
+def busy_loops(n: int) -> Iterator[None]:
+    """n processes that spin on a core each while the block runs."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hexapod bench walk", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -361,9 +377,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=120.0, help="s per walk")
     p.add_argument("--code", action="append", default=[], metavar="LABEL=DIR",
                    help="also walk the system of the checkout DIR, in turn with this one")
+    p.add_argument("--busy", type=int, default=0, metavar="N",
+                   help="run N busy-loop processes beside each walk (a loaded host)")
     args = p.parse_args(argv)
     if args.repeats < 1 or not 0 < args.goal <= 5:
         p.error("--repeats must be ≥ 1 and --goal within (0, 5] m")
+    if not 0 <= args.busy <= 16:
+        p.error("--busy must be within 0..16")
     codes = {NEW: REPO}
     for spec in args.code:
         label, sep, path = spec.partition("=")
@@ -377,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
         for gait in gaits:
             for _ in range(args.repeats):
                 for label, code in codes.items():
-                    w = walk_once(robot, gait, args.goal, args.timeout, code)
+                    with busy_loops(args.busy):
+                        w = walk_once(robot, gait, args.goal, args.timeout, code)
                     print(f"  {label} {robot} {gait}: {w.speed:.3f} m/s over {w.duration:.1f} s, "
                           f"error {w.error * 100:.1f} cm, latency p99 "
                           f"{w.latency_p99 * 1e3:.2f} ms, jitter p99 {w.jitter_p99 * 1e3:.2f} "
@@ -397,7 +418,8 @@ def ms(values: list[float]) -> str:
 def print_tables(args: argparse.Namespace, results: dict[tuple[str, str, str], list[Walk]],
                  load0: str, load1: str) -> None:
     print(f"\nWalking {args.goal:g} m on the simulated robots (flat scene, stabiliser off), "
-          f"median of {args.repeats}; {os.cpu_count()} CPUs, load average {load0} → {load1}\n")
+          f"median of {args.repeats}; {os.cpu_count()} CPUs, {args.busy} busy loops beside, "
+          f"load average {load0} → {load1}\n")
     print("| code | platform | gait | speed | middle half | nominal | walk time | final error "
           "| max abs roll | max abs pitch |")
     print("|---|---|---|---|---|---|---|---|---|---|")
