@@ -392,13 +392,21 @@ def main(argv: list[str] | None = None) -> int:
         codes[label] = Path(path).resolve()
     robots, gaits = args.robot or list(ROBOTS), args.gait or list(GAITS)
     results: dict[tuple[str, str, str], list[Walk]] = {}
+    failed: dict[tuple[str, str, str], list[str]] = {}
     load0 = " ".join(Path("/proc/loadavg").read_text().split()[:3])
     for robot in robots:
         for gait in gaits:
             for _ in range(args.repeats):
                 for label, code in codes.items():
-                    with busy_loops(args.busy):
-                        w = walk_once(robot, gait, args.goal, args.timeout, code)
+                    try:
+                        with busy_loops(args.busy):
+                            w = walk_once(robot, gait, args.goal, args.timeout, code)
+                    except RuntimeError as exc:  # a walk that did not end: an outcome
+                        print(f"  {label} {robot} {gait}: FAILED: {exc}", file=sys.stderr,
+                              flush=True)
+                        failed.setdefault((label, robot, gait), []).append(str(exc))
+                        results.setdefault((label, robot, gait), [])
+                        continue
                     print(f"  {label} {robot} {gait}: {w.speed:.3f} m/s over {w.duration:.1f} s, "
                           f"error {w.error * 100:.1f} cm, latency p99 "
                           f"{w.latency_p99 * 1e3:.2f} ms, jitter p99 {w.jitter_p99 * 1e3:.2f} "
@@ -407,7 +415,11 @@ def main(argv: list[str] | None = None) -> int:
                           file=sys.stderr, flush=True)
                     results.setdefault((label, robot, gait), []).append(w)
     load1 = " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    print_tables(args, results, load0, load1)
+    if failed:
+        print("\nWalks that did not end at the goal (left out of the medians):\n")
+        for (label, robot, gait), why in failed.items():
+            print(f"- {label} {robot} {gait}: {len(why)} of {args.repeats}: {why[0]}")
+    print_tables(args, {k: v for k, v in results.items() if v}, load0, load1)
     return 0
 
 
