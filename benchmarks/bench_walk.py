@@ -134,6 +134,7 @@ class Recorder:
     states: list[tuple[float, float]] = field(default_factory=list)  # (arrival, latency_s)
     cmds: list[tuple[float, float]] = field(default_factory=list)  # (arrival, sender's t)
     status: list[tuple[float, str]] = field(default_factory=list)  # (arrival, mode)
+    reason: str = ""  # the gait's newest reason (why it paused or stopped)
 
     def subscribe(self, session, keys: Keys) -> list:
         return [
@@ -166,6 +167,8 @@ class Recorder:
         m = unpack(s.payload.to_bytes())
         with self.lock:
             self.status.append((now, str(m.get("mode"))))
+            if m.get("reason"):
+                self.reason = str(m.get("reason"))
 
     def last_mode(self) -> str | None:
         with self.lock:
@@ -270,7 +273,7 @@ def walk_once(robot: str, gait: str, goal: float, timeout: float, code: Path = R
                     break
             if t0 is None or t1 is None:
                 raise RuntimeError(f"{robot}/{gait}: no walk to idle within {timeout:g} s "
-                                   f"(last mode {rec.last_mode()})")
+                                   f"(last mode {rec.last_mode()}: {rec.reason})")
             w1 = time.monotonic()
             cpu = {n: 100 * (cpu_seconds(p) - cpu0[n]) / (w1 - w0) for n, p in pids.items()}
             dead = system.check_alive()
