@@ -7,19 +7,24 @@
 Defaults per platform (:func:`default_params`), inside the tip boxes of eq. 9.2 / 9.6
 minus the 20 mm critical band of eq. 6.8 and limited by what the legs reach (checked
 with ``ik_body`` inside the driver's safe ranges; the tibia's −150° bounds the step
-height on the short leg and the stretched leg bounds the long one's stride):
+height on the short leg):
 
 =============== ====== ======= ====== ===== ======= ======= ===========================
 platform        stride lateral height swing tripod  ripple  wave (cycle = swing/(1−β))
 =============== ====== ======= ====== ===== ======= ======= ===========================
 phantomx        0.10 m 0.02 m  0.03 m 0.5 s 1.0 s   1.5 s   3.0 s; tripod 0.20 m/s
-phantomx_long   0.14 m 0.05 m  0.045 m 0.8 s 1.6 s  2.4 s   4.8 s; tripod 0.175 m/s
+phantomx_long   0.10 m 0.05 m  0.045 m 0.8 s 1.6 s  2.4 s   4.8 s; tripod 0.125 m/s
 =============== ====== ======= ====== ===== ======= ======= ===========================
 
-With these the tips stay within 83 % (phantomx) and 48 % (phantomx_long) of the
+With these the tips stay within 83 % (phantomx) and 34 % (phantomx_long) of the
 band-reduced boxes in x, and joint speeds stay below 4 rad/s (AX-18A: 10.2 rad/s).
 The long platform's box (±170 mm in x) is far larger than its legs reach from the
-nominal stance of eq. 9.5 while lifting, so its stride is set by reach, not by the box.
+nominal stance of eq. 9.5 while lifting. Its stride is not set by reach (0.14 m is
+reachable) but by what its AX-18As carry: at the rear of a 0.14 m stroke the stretched
+legs saturate femur and tibia servos and the front feet slide after landing, 9–16
+critical states a minute walking on flat ground (``servo.<id>.saturated``,
+``slip.<leg>``; the slides are in sim/truth too), against 0–2 at 0.10 m (three 60 s
+walks each, stabiliser off).
 """
 
 from __future__ import annotations
@@ -74,7 +79,7 @@ class GaitParams:
 # for the same time (joint speeds stay well below the AX-18A's no-load speed).
 _DEFAULTS: dict[str, tuple[float, float, float, float]] = {
     "phantomx": (0.10, 0.02, 0.03, 0.5),
-    "phantomx_long": (0.14, 0.05, 0.045, 0.8),
+    "phantomx_long": (0.10, 0.05, 0.045, 0.8),
 }
 
 
