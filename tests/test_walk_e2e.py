@@ -83,7 +83,9 @@ def test_walks_one_metre(robot: str, tmp_path) -> None:
             seen_walking |= mode == "walking"
             if seen_walking and mode == "idle":
                 break
-        assert seen_walking and rec.status["mode"] == "idle", rec.status
+        assert seen_walking and rec.status["mode"] == "idle", (
+            f"mode {rec.status.get('mode')}: {rec.status.get('reason')}\n"
+            + "\n".join(up.lines[-40:]))
         time.sleep(0.5)
         with rec.lock:
             rec.walking = False
