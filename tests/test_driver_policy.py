@@ -428,6 +428,26 @@ def test_a_silent_servo_is_a_sensing_loss_and_no_imu_needs_none() -> None:
     assert _reason(w.cmd(Q0)) == "accepted"
 
 
+def test_one_reply_missed_after_the_driver_was_held_up_is_not_a_silence() -> None:
+    """The driver did not poll for 0.3 s (its host held it up), then one poll misses a
+    servo's reply: the servo was asked once, it is not silent for 0.3 s. Missing its
+    replies over the timeout's span is."""
+    w = World(has_imu=False)
+    w.alive("gait")
+    w.owner("acquire", "gait")
+    valid = [True] * 18
+    valid[5] = False
+    w.now += 0.3
+    w.p.on_poll(Q0, valid, w.now)
+    assert w.p.tick(w.now) == (None, None)
+    assert _reason(w.cmd(Q0)) == "accepted"
+    for _ in range(5):
+        w.now += 0.02
+        w.p.on_poll(Q0, valid, w.now)
+    reason, _note = w.p.tick(w.now)
+    assert reason is not None and f"[{MODEL.servos.ids[5]}]" in reason
+
+
 def test_a_driver_held_up_by_its_host_is_not_a_sensing_loss() -> None:
     """No poll for a while (the bus thread starved): no servo is silent as of the newest
     poll, so the next cycle does not hold for it."""

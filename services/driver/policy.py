@@ -157,6 +157,9 @@ class DriverPolicy:
         # change, a lost port or start-up last set them (to their present positions).
         self.commanded: list[float] | None = None
         self.servo_seen = [-math.inf] * len(self.ids)
+        # The first poll each servo failed since it last answered (inf: it answered the
+        # newest poll it was asked in).
+        self.servo_failing = [math.inf] * len(self.ids)
         self.last_poll = -math.inf
         self.imu_seen = -math.inf
         # Sensing as the last tick found it (commands are decided with this: a driver that
@@ -344,6 +347,9 @@ class DriverPolicy:
         for i, ok in enumerate(valid):
             if ok:
                 self.servo_seen[i] = now
+                self.servo_failing[i] = math.inf
+            elif self.servo_failing[i] == math.inf:
+                self.servo_failing[i] = now
         if all(math.isfinite(t) for t in self.servo_seen):
             self.present = list(position)
 
@@ -351,13 +357,18 @@ class DriverPolicy:
         self.imu_seen = now
 
     def sensing_problem(self, now: float) -> str | None:
-        """Why sensing is not live at ``now`` (None: it is). A servo is silent when it has
-        not answered for the timeout as of the newest poll (not of ``now``: a driver held
-        up by its host has not polled, which says nothing about the servos)."""
+        """Why sensing is not live at ``now`` (None: it is). A servo is silent when the
+        polls it failed since it last answered span the timeout, as of the newest poll:
+        not as of ``now``, nor from its last answer (a driver held up by its host has not
+        asked the servos meanwhile, which says nothing about them; one poll missed after
+        such a gap is one missed reply, not a silence of the whole gap). One that never
+        answered is silent from its first missed poll."""
         if not math.isfinite(self.last_poll):
             return "no servo position read yet"
-        silent = [ident for ident, t in zip(self.ids, self.servo_seen, strict=True)
-                  if self.last_poll - t > self.sensing_timeout]
+        silent = [ident for ident, seen, failing in zip(
+                      self.ids, self.servo_seen, self.servo_failing, strict=True)
+                  if self.last_poll - failing >= self.sensing_timeout - 1e-9
+                  or (seen == -math.inf and failing < math.inf)]  # never answered
         if silent:
             return f"servo ids {silent} silent for more than {self.sensing_timeout:g} s"
         if self.has_imu and now - self.imu_seen > self.sensing_timeout:
