@@ -157,9 +157,8 @@ class DriverPolicy:
         # change, a lost port or start-up last set them (to their present positions).
         self.commanded: list[float] | None = None
         self.servo_seen = [-math.inf] * len(self.ids)
-        # The first poll each servo failed since it last answered (inf: it answered the
-        # newest poll it was asked in).
-        self.servo_failing = [math.inf] * len(self.ids)
+        # Polls in a row each servo has missed since it last answered.
+        self.servo_misses = [0] * len(self.ids)
         self.last_poll = -math.inf
         self.imu_seen = -math.inf
         # Sensing as the last tick found it (commands are decided with this: a driver that
@@ -347,9 +346,9 @@ class DriverPolicy:
         for i, ok in enumerate(valid):
             if ok:
                 self.servo_seen[i] = now
-                self.servo_failing[i] = math.inf
-            elif self.servo_failing[i] == math.inf:
-                self.servo_failing[i] = now
+                self.servo_misses[i] = 0
+            else:
+                self.servo_misses[i] += 1
         if all(math.isfinite(t) for t in self.servo_seen):
             self.present = list(position)
 
@@ -357,18 +356,18 @@ class DriverPolicy:
         self.imu_seen = now
 
     def sensing_problem(self, now: float) -> str | None:
-        """Why sensing is not live at ``now`` (None: it is). A servo is silent when the
-        polls it failed since it last answered span the timeout, as of the newest poll:
-        not as of ``now``, nor from its last answer (a driver held up by its host has not
-        asked the servos meanwhile, which says nothing about them; one poll missed after
-        such a gap is one missed reply, not a silence of the whole gap). One that never
-        answered is silent from its first missed poll."""
+        """Why sensing is not live at ``now`` (None: it is). A servo is silent when it
+        has not answered for the timeout as of the newest poll (not of ``now``: a driver
+        held up by its host has not polled, which says nothing about the servos) and
+        missed at least two polls in a row: one reply missed after such a gap is not a
+        silence of the whole gap. One that never answered is silent from its
+        first missed poll."""
         if not math.isfinite(self.last_poll):
             return "no servo position read yet"
-        silent = [ident for ident, seen, failing in zip(
-                      self.ids, self.servo_seen, self.servo_failing, strict=True)
-                  if self.last_poll - failing >= self.sensing_timeout - 1e-9
-                  or (seen == -math.inf and failing < math.inf)]  # never answered
+        silent = [ident for ident, seen, misses in zip(
+                      self.ids, self.servo_seen, self.servo_misses, strict=True)
+                  if misses >= 1 and (seen == -math.inf or (
+                      misses >= 2 and self.last_poll - seen > self.sensing_timeout))]
         if silent:
             return f"servo ids {silent} silent for more than {self.sensing_timeout:g} s"
         if self.has_imu and now - self.imu_seen > self.sensing_timeout:
