@@ -234,8 +234,7 @@ class LegOdometry:
         self.dead_reckoned += after[:2] - before[:2]
         xy = self.anchor + self.achieved_ratio() * self.dead_reckoned
         if self.pairs >= SEGMENT_PAIRS:
-            self.ratio = self.achieved_ratio()
-            self._close_segment()
+            self._close_segment()  # keeps its ratio for the next segment's start
             self.anchor = xy.copy()
         self.last_out = xy.copy()
         return np.array([xy[0], xy[1], after[2]])
