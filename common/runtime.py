@@ -6,6 +6,7 @@ Pure standard library and common.keys (the board-side driver uses it too).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import math
 import os
@@ -130,11 +131,20 @@ def short_gil_switch() -> None:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 
+# A launcher kills a service that has not stopped 10 s after SIGTERM; one still running
+# this long after its stop was asked for prints every thread's stack to stderr.
+STOP_DUMP_S = 6.0
+
+
 def stop_event() -> threading.Event:
     """An event set by SIGINT or SIGTERM, for a clean shutdown of a service loop."""
     ev = _SignalledEvent()
 
     def _handler(signum: int, _frame: object) -> None:
+        if not ev.is_set():
+            # A stop that hangs is killed by its launcher without a word: say first
+            # where every thread was, so the hang can be found.
+            faulthandler.dump_traceback_later(STOP_DUMP_S)
         ev.set()
 
     signal.signal(signal.SIGINT, _handler)

@@ -180,14 +180,37 @@ def _open_waiting(conf: zenoh.Config, stop: threading.Event | None,
     return box["session"]  # type: ignore[return-value]
 
 
-def close_quietly(session: zenoh.Session | None) -> None:
-    """Close a session; ``close`` can raise if a peer is frozen (API-NOTES)."""
+# zenoh's own close gives up after about 10 s (a link mid-reconnect, a frozen peer),
+# which is as long as a launcher waits before it kills a service. A service that is
+# stopping has nothing left to say: it waits this long, then exits without it (the
+# router drops the session when its lease runs out).
+CLOSE_TIMEOUT_S = 3.0
+
+
+def close_quietly(session: zenoh.Session | None, timeout: float = CLOSE_TIMEOUT_S) -> bool:
+    """Close a session within ``timeout`` seconds; True if it closed.
+
+    ``close`` can raise if a peer is frozen (API-NOTES) and can block: it runs on a
+    daemon thread, which is left behind (still holding the session, so the interpreter's
+    exit does not drop it and block again) if it does not finish in time.
+    """
     if session is None:
-        return
-    try:
-        session.close()
-    except Exception as exc:  # noqa: BLE001 - shutting down anyway
-        log.debug("zenoh session close: %s", exc)
+        return True
+    done = threading.Event()
+
+    def close() -> None:
+        try:
+            session.close()
+        except Exception as exc:  # noqa: BLE001 - shutting down anyway
+            log.debug("zenoh session close: %s", exc)
+        done.set()
+
+    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
+    if done.wait(timeout):
+        return True
+    log.warning("the zenoh session did not close within %g s; leaving it to its lease",
+                timeout)
+    return False
 
 
 def reply_error(query: zenoh.Query, text: str) -> None:

@@ -11,10 +11,12 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 import pytest
 
+from common.session import close_quietly
 from tests.procs import ExitWatch, Proc, children, free_port, group_members, hexapod
 from tools.launcher import check_listen, is_loopback_endpoint
 
@@ -105,6 +107,52 @@ def test_stop_event_wakes_when_the_signal_lands_on_another_thread() -> None:
     finally:
         p.kill9()
 
+
+
+# A service whose shutdown blocks after its stop was asked for (here: a sleep where a
+# zenoh call might hang), with the dump brought forward so the test is short.
+HUNG_STOP = """
+import os, signal, time
+import common.runtime as rt
+rt.STOP_DUMP_S = 0.5
+stop = rt.stop_event()
+print("waiting", flush=True)
+stop.wait()
+def shutting_down():
+    time.sleep(30)
+shutting_down()
+"""
+
+
+def test_a_stop_that_hangs_says_where() -> None:
+    p = Proc([sys.executable, "-c", HUNG_STOP])
+    try:
+        p.wait_for("waiting", timeout=30)
+        os.kill(p.popen.pid, signal.SIGTERM)
+        out = p.wait_for("in shutting_down", timeout=EXIT_BOUND_S)
+        assert "Timeout (0:00:00.500000)!" in p.output(), out
+        assert p.popen.poll() is None  # it only says where; the launcher decides
+    finally:
+        p.kill9()
+
+
+class _StuckSession:
+    """A session whose close blocks, as zenoh's does for a link mid-reconnect."""
+
+    def __init__(self) -> None:
+        self.released = threading.Event()
+
+    def close(self) -> None:
+        self.released.wait(30)
+
+
+def test_a_session_close_that_blocks_is_left_after_its_bound() -> None:
+    stuck = _StuckSession()
+    try:
+        assert close_quietly(stuck, timeout=0.2) is False  # type: ignore[arg-type]
+    finally:
+        stuck.released.set()
+    assert close_quietly(None) is True
 
 
 def test_every_service_says_it_waits_and_stops_on_a_signal(tmp_path: Path) -> None:
