@@ -752,6 +752,10 @@ STABILISER_EVENT = Tagged("stabiliser/event", "event", {
         execution=(f_str(EXECUTIONS), OPT),
         placed=(F_LEGS, OPT),  # legs put down at c_init on the way
         rearmed=(F_IDS, OPT),  # servos re-armed on the way
+        # How many recoveries in a row this cause came back right after the hand-back
+        # (the legs it named, within RECUR_S); resumed false: the gait was left paused.
+        recurrence=(f_int(0, 1000), OPT),
+        resumed=(F_BOOL, OPT),
     ),
     "failed": _EVENT_BASE.extend(
         "failed", "A recovery step failed; the reason says which and why.",

@@ -811,6 +811,52 @@ def test_a_leg_at_its_torque_limit_is_unloaded_like_a_slipping_one() -> None:
     assert rec2.firsts == [([], []), ([1], [])]
 
 
+def _recover(w: World, violations: tuple[str, ...], seq: int) -> dict:
+    """One whole recovery from a critical state to the hand-back; its recovered event."""
+    hand_over(w, violations=violations, seq=seq)
+    w.stream()
+    w.state(cls="stable", seq=seq + 1)
+    rec = w.events[-1]
+    assert rec["event"] == "recovered", w.names()
+    w.release_ok()
+    w.answer("set_nominal", {"mode": "paused"})
+    return rec
+
+
+def test_a_cause_that_comes_back_after_each_hand_back_leaves_the_gait_paused() -> None:
+    """The long robot's middle femur saturating again about a second after each hand-back
+    (the stance the recovery left it in): recovered every time, the gait resumed twice,
+    then left paused where the recovery made it stable; an unrelated or late trigger
+    starts the count again."""
+    femur = MODEL.servos.ids[7]  # middle_left's femur
+    w = World()
+    sat = (f"servo.{femur}.saturated",)
+    seq = 10
+    for n in range(pol.MAX_RECURRENCES):
+        rec = _recover(w, sat, seq)
+        assert rec["recurrence"] == n and rec["resumed"] is True
+        w.answer("resume", {"mode": "walking"})
+        w.advance(1.0)  # back within RECUR_S
+        seq += 10
+    rec = _recover(w, sat, seq)
+    assert rec["recurrence"] == pol.MAX_RECURRENCES and rec["resumed"] is False
+    assert not w.has_query("resume") and w.p.phase is pol.Phase.IDLE
+    assert any(isinstance(a, pol.Log) and "left paused" in a.text for a in w.actions)
+    resumes = w.ops().count("resume")
+    assert resumes == pol.MAX_RECURRENCES
+    # the operator resumes: the count starts again
+    w.advance(1.0)
+    assert _recover(w, sat, seq + 10)["recurrence"] == 0
+    w.answer("resume", {"mode": "walking"})
+    # later than RECUR_S, or another leg: not the same cause
+    w.advance(pol.RECUR_S + 0.5)
+    assert _recover(w, sat, seq + 20)["recurrence"] == 0
+    w.answer("resume", {"mode": "walking"})
+    w.advance(1.0)
+    other = (f"servo.{MODEL.servos.ids[4]}.saturated",)  # front_right's femur
+    assert _recover(w, other, seq + 30)["recurrence"] == 0
+
+
 def test_commands_yield_at_a_servos_torque_limit_instead_of_pushing_on() -> None:
     """A joint whose servo state shows it at the AX's Torque Limit, pushing the way the
     stream goes on asking, is held back towards where it stands (compliance.LoadGovernor):

@@ -51,6 +51,10 @@ What a critical state calls for
   again it is lifted and re-placed;
 * otherwise the feet-fixed recovery, re-stepping, or p_s (plans.py).
 
+A cause that comes back right after the hand-back (RECUR_S) on a leg the last recovery
+unloaded or lost is recovered again; after MAX_RECURRENCES in a row the gait is left
+paused (``recovered`` says ``resumed: false``) rather than paused and resumed forever.
+
 Every command of a recovery goes out through the load governor
 (common.compliance.LoadGovernor): a joint the newest servo/state shows at its Torque Limit,
 pushed further the way it pushes, yields towards where it stands instead of holding the
@@ -95,6 +99,12 @@ STALE_S = 0.2  # only act on fresh states: older ones are a backlog
 SERVO_STALE_S = 0.1  # the load governor judges by servo states this fresh (≈ 10 polls)
 GOVERN_TAIL_S = 0.5  # a stream's last sample repeated this long while the governor holds it
 MAX_ATTEMPTS = 2
+# A critical state this soon after a hand-back, naming a leg the last recovery unloaded or
+# lost, is that cause come back (a stance the gait cannot walk on from, say): recovered
+# again, but after MAX_RECURRENCES of them in a row the gait is left paused where the
+# recovery made it stable, instead of pausing and resuming it without end.
+RECUR_S = 3.0
+MAX_RECURRENCES = 2
 MAX_REPLANS = 4  # a slip, a saturation or a lost leg during a recovery: plans from that state
 PLAN_WAIT_S = 2.0  # owning the servos, the samples must be there by then (p_s: ≤ 0.5 s)
 ALARMS = ("overload", "overheating", "input_voltage")  # with "limp": the leg is lost
@@ -270,6 +280,7 @@ class Episode:
     governed: set[int] = field(default_factory=set)  # joints the governor held back
     last_t: float = -math.inf  # the time that goal was stamped with
     replans: int = 0  # times a state during the recovery made it plan again
+    recurrence: int = 0  # the recoveries before it in a row whose cause came back (RECUR_S)
 
 
 class StabiliserPolicy:
@@ -298,6 +309,9 @@ class StabiliserPolicy:
         self.servo: Fields | None = None  # the newest servo/state (the load governor's)
         self.servo_rx = -math.inf
         self.counts = {"critical": 0, "observed": 0, "recovered": 0, "failed": 0}
+        # the last hand-back to a gait: when, the legs its recovery unloaded or lost, and
+        # its episode's recurrence count
+        self.handed_back: tuple[float, frozenset[int], int] | None = None
 
     @staticmethod
     def speed(model: RobotModel) -> float:
@@ -402,13 +416,16 @@ class StabiliserPolicy:
             self.ep.owned = False
             return self._after_release(now)
         if what == "set_nominal":
-            return self._ask("gait", "resume", {"op": "resume"}, now, HANDBACK_TIMEOUT_S,
-                             Phase.RESUMING)
+            return self._resume(now)
         if what == "resume":
             out: list[Action] = []
             if reply.get("mode") == "paused":
                 out.append(Log("warning", "the gait stays paused after resume: "
                                + (reply.get("reason") or "no reason given")))
+            ep = self.ep
+            assert ep is not None
+            self.handed_back = (now, frozenset(ep.trigger.unload) | set(ep.trigger.lost),
+                                ep.recurrence)
             return out + self._done(now)
         return []
 
@@ -514,7 +531,8 @@ class StabiliserPolicy:
             self.quiet_until = now + COOLDOWN_S
             return [self._event("critical", now, **base), self._event("observed", now, **base),
                     log]
-        self.ep = ep = Episode(state=m, rx=rx, trigger=trig, first_rx=rx)
+        self.ep = ep = Episode(state=m, rx=rx, trigger=trig, first_rx=rx,
+                               recurrence=self._recurrence(trig, rx))
         self.governor.reset()
         out: list[Action] = []
         # The pause goes first: it is on its way while the recovery is planned (tick).
@@ -525,6 +543,15 @@ class StabiliserPolicy:
         else:
             out += self._begin_acquire(now)
         return out + [self._event("critical", now, **base), log]
+
+    def _recurrence(self, trig: Trigger, rx: float) -> int:
+        """How many recoveries in a row the cause of ``trig`` came back after (RECUR_S)."""
+        if self.handed_back is None:
+            return 0
+        t, legs, n = self.handed_back
+        if rx - t > RECUR_S or not legs & (set(trig.unload) | set(trig.lost)):
+            return 0
+        return n + 1
 
     def _plan(self, now: float) -> list[Action]:
         ep = self.ep
@@ -755,7 +782,9 @@ class StabiliserPolicy:
         self.counts["recovered"] += 1
         ev = self._event("recovered", now, attempt=ep.attempt, recovery_s=rx - ep.first_rx,
                          fallback=False, margin=m["margin"], execution=ep.rec.execution,
-                         placed=sorted(set(ep.rec.placed + ep.placed)), rearmed=ep.rearmed)
+                         placed=sorted(set(ep.rec.placed + ep.placed)), rearmed=ep.rearmed,
+                         recurrence=ep.recurrence,
+                         **({"resumed": not self._leave_paused(ep)} if ep.gait else {}))
         log = Log("info", f"recovered in {rx - ep.first_rx:.2f} s (attempt {ep.attempt}, "
                   f"{ep.rec.execution})")
         return [ev, log, *self._hand_back(now)]
@@ -813,8 +842,28 @@ class StabiliserPolicy:
                 req["swing_first"] = list(ep.trigger.unload)
             return self._ask("gait", "set_nominal", req, now, HANDBACK_TIMEOUT_S,
                              Phase.NOMINAL)
-        return self._ask("gait", "resume", {"op": "resume"}, now, HANDBACK_TIMEOUT_S,
-                         Phase.RESUMING)
+        return self._resume(now)
+
+    @staticmethod
+    def _leave_paused(ep: Episode) -> bool:
+        return ep.recurrence >= MAX_RECURRENCES
+
+    def _resume(self, now: float) -> list[Action]:
+        """The hand-back's last step: resume the gait, unless the cause of this recovery
+        came back after each of the last MAX_RECURRENCES (the gait is left paused, standing
+        where the recovery made it stable, for an operator's resume or new goal)."""
+        ep = self.ep
+        assert ep is not None
+        if not self._leave_paused(ep):
+            return self._ask("gait", "resume", {"op": "resume"}, now, HANDBACK_TIMEOUT_S,
+                             Phase.RESUMING)
+        legs = ", ".join(LEG_NAMES[i] for i in
+                         sorted(set(ep.trigger.unload) | set(ep.trigger.lost)))
+        self.handed_back = None  # an operator's resume starts the count again
+        return [Log("warning", f"{legs}: critical again within {RECUR_S:g} s of each of the "
+                    f"last {ep.recurrence} hand-backs; the gait is left paused where the "
+                    "recovery made it stable (resume or a new goal walks on)"),
+                *self._done(now)]
 
     def _done(self, now: float) -> list[Action]:
         self._reset()
