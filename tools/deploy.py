@@ -824,12 +824,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             _write_state(args.host, system)
         print(f"deploy up ({args.host}): " + ", ".join(
             f"{r.spec.name} (pid {r.popen.pid})" for r in system.running), flush=True)
-        while not system.stop_event.wait(1.0):
-            dead = system.check_alive()
-            if dead:
-                system.log.error("service(s) exited: %s; stopping", ", ".join(dead))
-                return 1
-        return 0
+        return system.supervise()
     except Interrupted as exc:
         system.log.info("%s; stopping", exc)
         return 1

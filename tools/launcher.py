@@ -273,6 +273,17 @@ class System:
     def check_alive(self) -> list[str]:
         return [r.spec.name for r in self.running if r.popen.poll() is not None]
 
+    def supervise(self) -> int:
+        """Watch the running services until a stop (0) or until one exits (1: the
+        others are then stopped by the caller's :meth:`stop`, as a half system must not
+        go on driving a robot)."""
+        while not self.stop_event.wait(1.0):
+            dead = self.check_alive()
+            if dead:
+                self.log.error("service(s) exited: %s; stopping", ", ".join(dead))
+                return 1
+        return 0
+
     def stop(self) -> None:
         """Stop the services in reverse start order, each before the next: the driver
         lets go of the emulated devices before the simulator removes them, and the
@@ -392,12 +403,7 @@ def main(argv: list[str]) -> int:
             from tools import demo
 
             return demo.run(args.robot, endpoint, stop=system.stop_event, model=args.model)
-        while not system.stop_event.wait(1.0):
-            dead = system.check_alive()
-            if dead:
-                system.log.error("service(s) exited: %s; stopping the system", ", ".join(dead))
-                return 1
-        return 0
+        return system.supervise()
     except Interrupted as exc:
         system.log.info("%s; stopping", exc)
         return 1
