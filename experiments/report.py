@@ -479,6 +479,15 @@ def _summaries(cells: dict[grid.Cell, dict[str, dict[str, Any]]]
     return out
 
 
+def _fails_somewhere(cells: dict[grid.Cell, dict[str, dict[str, Any]]]) -> bool:
+    """The unstabilised robot toppled or raised an alarm in at least one cell."""
+    for _cell, arms in _summaries(cells):
+        off = arms.get("off")
+        if off is not None and ((off["topples"] or 0) >= 1 or off["alarm_servos"] >= 1):
+            return True
+    return False
+
+
 def table_failing_cells(cells: dict[grid.Cell, dict[str, dict[str, Any]]]) -> str:
     """The cells where the unstabilised arm has ≥ 1 topple or alarm, what the stabilised
     arm does there, and its targets (scoring.cell_targets)."""
@@ -554,7 +563,9 @@ def sensitivity_body(out: Path, heading: str = "##") -> tuple[str, list]:
     found = grid.load_grid(out)
     if not found:
         return ("", series)
-    for robot, cells in found.items():
+    # The robots whose unstabilised arm fails somewhere lead (RESULTS leads with them).
+    for robot, cells in sorted(found.items(), key=lambda kv: (not _fails_somewhere(kv[1]),
+                                                              kv[0])):
         total = len(grid.full_grid())
         wall = sum(float(r.get("wall_s") or 0.0) for a in cells.values() for r in a.values())
         settings = _grid_settings(cells)

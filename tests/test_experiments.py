@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -400,3 +401,21 @@ def test_experiment_end_to_end(tmp_path) -> None:
         assert "fig_9_5.png" in text and (out / "fig_9_5.png").stat().st_size > 10_000
     else:
         assert "Fig. 9.5 shows" not in text
+
+
+def test_the_robot_whose_unstabilised_arm_fails_leads_the_sensitivity_report(tmp_path) -> None:
+    """phantomx sorts first by name, but its slips never hurt it: the long robot's grid,
+    where the unstabilised arm latches alarms, comes first."""
+    import shutil
+
+    src = Path(__file__).resolve().parents[1] / "docs" / "results" / "sensitivity"
+    for robot in ("phantomx", "phantomx_long"):
+        (tmp_path / "sensitivity" / robot).mkdir(parents=True)
+        for arm in ("off", "on"):
+            name = f"free-0.1s-cs16-0kg-{arm}.json"
+            shutil.copy(src / robot / name, tmp_path / "sensitivity" / robot / name)
+    cells = grid.load_grid(tmp_path)
+    assert not report._fails_somewhere(cells["phantomx"])
+    assert report._fails_somewhere(cells["phantomx_long"])
+    text, _ = report.sensitivity_body(tmp_path)
+    assert text.index("(phantomx_long)") < text.index("(phantomx)")
