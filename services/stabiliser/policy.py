@@ -189,6 +189,11 @@ class Trigger:
         Torque Limit (before the AX latches its overload); a lost leg is left alone."""
         return sorted((set(self.slipping) | set(self.saturated)) - set(self.lost))
 
+    @property
+    def legs(self) -> list[int]:
+        """Every leg the recovery acts on: unloaded and re-placed, or lost."""
+        return sorted(set(self.unload) | set(self.lost))
+
 
 def analyse(model: RobotModel, violations: list[str]) -> Trigger:
     """The slipping and lost legs a state's violations name (unknown names are ignored)."""
@@ -424,8 +429,7 @@ class StabiliserPolicy:
                                + (reply.get("reason") or "no reason given")))
             ep = self.ep
             assert ep is not None
-            self.handed_back = (now, frozenset(ep.trigger.unload) | set(ep.trigger.lost),
-                                ep.recurrence)
+            self.handed_back = (now, frozenset(ep.trigger.legs), ep.recurrence)
             return out + self._done(now)
         return []
 
@@ -549,7 +553,7 @@ class StabiliserPolicy:
         if self.handed_back is None:
             return 0
         t, legs, n = self.handed_back
-        if rx - t > RECUR_S or not legs & (set(trig.unload) | set(trig.lost)):
+        if rx - t > RECUR_S or not legs.intersection(trig.legs):
             return 0
         return n + 1
 
@@ -717,7 +721,7 @@ class StabiliserPolicy:
         slipping or lost, carry none."""
         assert ep.held is not None
         keep = np.asarray(ep.state["support"], dtype=bool).copy()
-        moved = set(ep.trigger.unload) | set(ep.trigger.lost)
+        moved = set(ep.trigger.legs)
         if ep.rec is not None:
             moved |= set(ep.rec.placed)
         keep[sorted(moved)] = False
@@ -857,8 +861,7 @@ class StabiliserPolicy:
         if not self._leave_paused(ep):
             return self._ask("gait", "resume", {"op": "resume"}, now, HANDBACK_TIMEOUT_S,
                              Phase.RESUMING)
-        legs = ", ".join(LEG_NAMES[i] for i in
-                         sorted(set(ep.trigger.unload) | set(ep.trigger.lost)))
+        legs = ", ".join(LEG_NAMES[i] for i in ep.trigger.legs)
         self.handed_back = None  # an operator's resume starts the count again
         return [Log("warning", f"{legs}: critical again within {RECUR_S:g} s of each of the "
                     f"last {ep.recurrence} hand-backs; the gait is left paused where the "
