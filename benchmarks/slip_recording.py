@@ -99,7 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.recording.is_file():
         ap.error(f"no such recording: {args.recording}")
-    rec = read(args.recording, args.robot)
+    try:
+        rec = read(args.recording, args.robot)
+    except Exception as exc:  # noqa: BLE001 - a truncated or foreign file: say so, no trace
+        ap.error(f"{args.recording}: not a readable MCAP recording ({type(exc).__name__}: "
+                 f"{exc})")
     if not rec["sim/truth"] or not rec["state"]:
         ap.error(f"{args.recording}: no sim/truth or no state of robot {args.robot!r}")
     iv = np.diff([t for t, _ in rec["state"]]) * 1e3
